@@ -1,0 +1,36 @@
+# The two README commands: `make demo` (the whole chain on the embedded synthetic default, CPU)
+# and `make test` (the test suite). Each creates .venv if missing and installs what it needs.
+PYTHON ?= python3
+VENV   := .venv
+PY     := $(VENV)/bin/python
+STAMP  := $(VENV)/.installed
+JOBS   ?= 2
+
+.PHONY: demo test test-all lint bench clean-results install
+
+install: $(STAMP)
+
+$(STAMP): pyproject.toml
+	@test -x $(PY) || $(PYTHON) -m venv $(VENV)
+	@# No CUDA here: take the CPU wheel first so no multi-GB CUDA build is pulled in.
+	@if ! command -v nvidia-smi >/dev/null 2>&1 && ! $(PY) -c "import torch" >/dev/null 2>&1; then \
+		$(PY) -m pip install -q "torch==2.13.0"; fi
+	$(PY) -m pip install -q -e ".[dev]"
+	@touch $(STAMP)
+
+demo: $(STAMP)
+	$(VENV)/bin/snakemake results/synthetic_tiny.json tables/synthetic.md -j $(JOBS) --config demo=1 -p
+
+test: $(STAMP)
+	@$(PY) -m pytest -q; rc=$$?; \
+	if [ $$rc -eq 5 ]; then echo "pytest: no tests were collected (exit 5)"; fi; exit $$rc
+
+test-all: $(STAMP)
+	$(PY) -m pytest -q -m ""
+
+lint: $(STAMP)
+	$(VENV)/bin/snakemake --lint
+	$(VENV)/bin/snakemake -n results/real275_swinl.json --quiet all
+
+clean-results:
+	rm -rf results tables logs

@@ -1,0 +1,100 @@
+"""params.yaml validation: errors name the key path and what is allowed."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+import yaml
+
+from yopo.cli import main
+from yopo.config import DEFAULT_PARAMS, apply_variant, deep_merge, load_params
+from yopo.io import ConfigError
+
+
+def _write(tmp_path: Path, mutate) -> Path:
+    params = yaml.safe_load(DEFAULT_PARAMS.read_text())
+    mutate(params)
+    p = tmp_path / "params.yaml"
+    p.write_text(yaml.safe_dump(params))
+    return p
+
+
+def test_shipped_params_are_valid_with_every_variant():
+    params = load_params()
+    assert params["model"]["num_queries"] == 100
+    assert params["matcher"]["cost_trans"] == 5.0 and params["loss"]["depth"] == 50.0
+    for name in params["variants"]:
+        load_params(variant=name)
+
+
+def test_misspelt_key_names_path_and_suggests(tmp_path):
+    p = _write(tmp_path, lambda d: d["train"].__setitem__("lrr", 1e-3))
+    with pytest.raises(ConfigError) as exc:
+        load_params(p)
+    msg = str(exc.value)
+    assert "train.lrr" in msg and "did you mean 'lr'" in msg and "allowed keys" in msg
+
+
+def test_wrong_type_and_out_of_range(tmp_path):
+    p = _write(tmp_path, lambda d: d["train"].__setitem__("epochs", "twelve"))
+    with pytest.raises(ConfigError, match=r"train\.epochs: 'twelve' is not of type 'integer'"):
+        load_params(p)
+    p = _write(tmp_path, lambda d: d["matcher"].__setitem__("cost_rot", -2))
+    with pytest.raises(ConfigError, match=r"matcher\.cost_rot: -2 is less than the minimum of 0"):
+        load_params(p)
+
+
+def test_enum_lists_allowed_values(tmp_path):
+    p = _write(tmp_path, lambda d: d["model"].__setitem__("backbone", "vgg16"))
+    with pytest.raises(ConfigError, match=r"model\.backbone: 'vgg16' is not allowed; allowed values: 'r50'"):
+        load_params(p)
+
+
+def test_missing_key_gets_schema_default(tmp_path):
+    p = _write(tmp_path, lambda d: d["loss"].pop("depth"))
+    assert load_params(p)["loss"]["depth"] == 50.0
+
+
+def test_bad_variant_key_fails_at_load(tmp_path):
+    def mutate(d):
+        d["variants"]["broken"] = {"overrides": {"model": {"hiden_dim": 3}}}
+
+    with pytest.raises(ConfigError, match=r"variant broken.*model\.hiden_dim: unknown key"):
+        load_params(_write(tmp_path, mutate))
+
+
+def test_unknown_variant_lists_valid_ones():
+    with pytest.raises(ConfigError, match=r"unknown variant 'tny' \(did you mean 'tiny'\?\); valid variants:"):
+        load_params(variant="tny")
+
+
+def test_overrides_and_variant_merge():
+    params = load_params(variant="tiny", overrides=["train.lr=2e-4", "model.pose_head.class_wise=false"])
+    assert params["train"]["lr"] == 2e-4
+    assert params["model"]["pose_head"]["class_wise"] is False
+    assert params["model"]["backbone"] == "resnet_tiny"
+    assert params["_variant"] == "tiny"
+
+
+def test_deep_merge_does_not_mutate_base():
+    base = {"a": {"b": 1, "c": 2}}
+    out = deep_merge(base, {"a": {"b": 5}})
+    assert out == {"a": {"b": 5, "c": 2}} and base == {"a": {"b": 1, "c": 2}}
+    assert apply_variant(base, None) is base
+
+
+def test_validate_cli_exit_codes(tmp_path, capsys):
+    assert main(["validate"]) == 0
+    p = _write(tmp_path, lambda d: d["evaluation"].__setitem__("protocol", "coco"))
+    assert main(["validate", str(p)]) == 2
+    err = capsys.readouterr().err
+    assert "evaluation.protocol" in err and "'nocs'" in err
+
+
+def test_snakemake_validate_agrees():
+    """The Snakefile validates with the same schema; it must accept the shipped params."""
+    from snakemake.utils import validate
+
+    config = yaml.safe_load(DEFAULT_PARAMS.read_text())
+    validate(config, str(Path(DEFAULT_PARAMS).parent / "workflow" / "schemas" / "params.schema.yaml"))

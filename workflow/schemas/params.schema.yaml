@@ -1,0 +1,195 @@
+# JSON Schema (draft 2020-12) of params.yaml. Used by the Snakefile (snakemake.utils.validate)
+# and by yopo.config.load_params (one loader, one source of defaults).
+$schema: "https://json-schema.org/draft/2020-12/schema"
+description: YOPO pipeline parameters
+type: object
+additionalProperties: false
+required: [seed, paths, data, model, matcher, loss, train, finetune, distributed, evaluation, variants]
+
+$defs:
+  pos_number: {type: number, exclusiveMinimum: 0}
+  nonneg_number: {type: number, minimum: 0}
+  pos_int: {type: integer, minimum: 1}
+  nonneg_int: {type: integer, minimum: 0}
+  epochs_list: {type: array, items: {type: integer, minimum: 0}, uniqueItems: true}
+  size_pair:
+    oneOf:
+      - {type: "null"}
+      - {type: array, items: {type: integer, minimum: 16}, minItems: 2, maxItems: 2}
+  split_counts:
+    type: object
+    additionalProperties: false
+    properties:
+      train: {$ref: "#/$defs/nonneg_int"}
+      test: {$ref: "#/$defs/nonneg_int"}
+    required: [train, test]
+
+properties:
+  seed: {type: integer, minimum: 0, default: 42}
+
+  paths:
+    type: object
+    additionalProperties: false
+    properties:
+      data: {type: string, default: data}
+      resources: {type: string, default: resources}
+      results: {type: string, default: results}
+
+  data:
+    type: object
+    additionalProperties: false
+    properties:
+      prepare:
+        type: object
+        additionalProperties: false
+        properties:
+          max_box_width: {$ref: "#/$defs/pos_int", default: 600}
+          max_box_height: {$ref: "#/$defs/pos_int", default: 440}
+          min_depth_pixels: {$ref: "#/$defs/nonneg_int", default: 64}
+          mug_convention: {enum: [spd, nocs], default: spd}
+          broken_camera_val_mesh: {enum: [dmsr, spd], default: dmsr}
+      synthetic:
+        type: object
+        additionalProperties: false
+        properties:
+          seed: {$ref: "#/$defs/nonneg_int", default: 0}
+          width: {type: integer, minimum: 64, default: 640}
+          height: {type: integer, minimum: 64, default: 480}
+          real: {$ref: "#/$defs/split_counts"}
+          camera: {$ref: "#/$defs/split_counts"}
+          min_objects: {$ref: "#/$defs/pos_int", default: 1}
+          max_objects: {type: integer, minimum: 1, maximum: 12, default: 6}
+          max_distractors: {$ref: "#/$defs/nonneg_int", default: 2}
+      loader:
+        type: object
+        additionalProperties: false
+        properties:
+          box_source: {enum: [direct, projected], default: direct}
+          num_workers: {$ref: "#/$defs/nonneg_int", default: 2}
+
+  model:
+    type: object
+    additionalProperties: false
+    properties:
+      backbone: {enum: [r50, swinl, resnet_tiny], default: r50}
+      num_classes:
+        oneOf: [{type: "null"}, {$ref: "#/$defs/pos_int"}]
+        default: null
+      num_feature_levels: {enum: [4, 5], default: 4}
+      hidden_dim: {$ref: "#/$defs/pos_int", default: 256}
+      nheads: {$ref: "#/$defs/pos_int", default: 8}
+      enc_layers: {$ref: "#/$defs/pos_int", default: 6}
+      dec_layers: {$ref: "#/$defs/pos_int", default: 6}
+      dim_feedforward: {$ref: "#/$defs/pos_int", default: 2048}
+      dropout: {type: number, minimum: 0, maximum: 1, default: 0.0}
+      enc_n_points: {$ref: "#/$defs/pos_int", default: 4}
+      dec_n_points: {$ref: "#/$defs/pos_int", default: 4}
+      num_queries: {$ref: "#/$defs/pos_int", default: 100}
+      pe_temperature: {$ref: "#/$defs/pos_number", default: 20}
+      dn:
+        type: object
+        additionalProperties: false
+        properties:
+          enabled: {type: boolean, default: true}
+          number: {$ref: "#/$defs/nonneg_int", default: 100}
+          label_noise_ratio: {type: number, minimum: 0, maximum: 1, default: 0.5}
+          box_noise_scale: {$ref: "#/$defs/nonneg_number", default: 1.0}
+      pose_head:
+        type: object
+        additionalProperties: false
+        properties:
+          enabled: {type: boolean, default: true}
+          box_conditioning:
+            type: array
+            items: {enum: [center, z, rot, size]}
+            uniqueItems: true
+            default: [center, z]
+          class_wise: {type: boolean, default: true}
+          dn_pose_loss: {type: boolean, default: true}
+
+  matcher:
+    type: object
+    additionalProperties: false
+    properties:
+      cost_class: {$ref: "#/$defs/nonneg_number", default: 2.0}
+      cost_bbox: {$ref: "#/$defs/nonneg_number", default: 5.0}
+      cost_giou: {$ref: "#/$defs/nonneg_number", default: 2.0}
+      cost_trans: {$ref: "#/$defs/nonneg_number", default: 5.0}
+      cost_rot: {$ref: "#/$defs/nonneg_number", default: 2.0}
+      use_3d_costs: {type: boolean, default: true}
+      focal_alpha: {type: number, minimum: 0, maximum: 1, default: 0.25}
+
+  loss:
+    type: object
+    additionalProperties: false
+    properties:
+      cls: {$ref: "#/$defs/nonneg_number", default: 1.0}
+      bbox: {$ref: "#/$defs/nonneg_number", default: 5.0}
+      giou: {$ref: "#/$defs/nonneg_number", default: 2.0}
+      center2d: {$ref: "#/$defs/nonneg_number", default: 5.0}
+      depth: {$ref: "#/$defs/nonneg_number", default: 50.0}
+      rot: {$ref: "#/$defs/nonneg_number", default: 5.0}
+      scale: {$ref: "#/$defs/nonneg_number", default: 5.0}
+      focal_alpha: {type: number, minimum: 0, maximum: 1, default: 0.25}
+      focal_gamma: {$ref: "#/$defs/nonneg_number", default: 2.0}
+
+  train:
+    type: object
+    additionalProperties: false
+    properties:
+      epochs: {$ref: "#/$defs/pos_int", default: 12}
+      lr: {$ref: "#/$defs/pos_number", default: 1.0e-4}
+      lr_backbone: {$ref: "#/$defs/nonneg_number", default: 1.0e-5}
+      weight_decay: {$ref: "#/$defs/nonneg_number", default: 1.0e-4}
+      clip_max_norm: {$ref: "#/$defs/nonneg_number", default: 0.1}
+      lr_drop_epochs: {$ref: "#/$defs/epochs_list", default: [11]}
+      lr_gamma: {$ref: "#/$defs/pos_number", default: 0.1}
+      global_batch_size: {$ref: "#/$defs/pos_int", default: 16}
+      batch_size_per_gpu: {$ref: "#/$defs/pos_int", default: 4}
+      amp: {type: boolean, default: true}
+      input_size: {$ref: "#/$defs/size_pair", default: null}
+      augment:
+        type: object
+        additionalProperties: false
+        properties:
+          enabled: {type: boolean, default: true}
+          hflip_prob: {type: number, minimum: 0, maximum: 1, default: 0.5}
+          max_translate_px: {$ref: "#/$defs/nonneg_int", default: 32}
+      checkpoint_every_steps: {$ref: "#/$defs/pos_int", default: 500}
+      log_every_steps: {$ref: "#/$defs/pos_int", default: 20}
+
+  finetune:
+    type: object
+    additionalProperties: false
+    properties:
+      epochs: {$ref: "#/$defs/nonneg_int", default: 12}
+      lr: {$ref: "#/$defs/pos_number", default: 1.0e-4}
+      lr_drop_epochs: {$ref: "#/$defs/epochs_list", default: [11]}
+
+  distributed:
+    type: object
+    additionalProperties: false
+    properties:
+      gpus_per_node: {$ref: "#/$defs/pos_int", default: 4}
+      nodes: {$ref: "#/$defs/pos_int", default: 1}
+
+  evaluation:
+    type: object
+    additionalProperties: false
+    properties:
+      protocol: {enum: [nocs, strict, housecat], default: nocs}
+      top_n: {$ref: "#/$defs/pos_int", default: 100}
+      score_threshold: {type: number, minimum: 0, maximum: 1, default: 0.0}
+
+  variants:
+    type: object
+    propertyNames: {pattern: "^[a-z0-9][a-z0-9_]*$"}
+    additionalProperties:
+      type: object
+      additionalProperties: false
+      required: [overrides]
+      properties:
+        description: {type: string}
+        table: {type: string}
+        row: {type: string}
+        overrides: {type: object}

@@ -1,0 +1,136 @@
+"""Rotation representations and distances (numpy and torch).
+
+The 6D representation is Zhou et al., "On the continuity of rotation
+representations in neural networks" (CVPR 2019), which the paper uses for the
+rotation branch: the first two columns of R, orthonormalised by Gram-Schmidt.
+"""
+
+from __future__ import annotations
+
+
+import numpy as np
+import torch
+
+_Y_AXIS = (0.0, 1.0, 0.0)
+
+
+def rot6d_to_matrix(d6: torch.Tensor, eps: float = 1e-8) -> torch.Tensor:
+    """Map (..., 6) vectors to rotation matrices (..., 3, 3) by Gram-Schmidt.
+
+    ``d6[..., :3]`` and ``d6[..., 3:]`` are the unnormalised first and second
+    columns; the result has det +1 and is differentiable everywhere except at
+    degenerate (parallel) inputs.
+    """
+    a1, a2 = d6[..., :3], d6[..., 3:6]
+    b1 = a1 / a1.norm(dim=-1, keepdim=True).clamp_min(eps)
+    a2 = a2 - (b1 * a2).sum(-1, keepdim=True) * b1
+    b2 = a2 / a2.norm(dim=-1, keepdim=True).clamp_min(eps)
+    b3 = torch.cross(b1, b2, dim=-1)
+    return torch.stack((b1, b2, b3), dim=-1)
+
+
+def matrix_to_rot6d(R: torch.Tensor) -> torch.Tensor:
+    """Inverse of :func:`rot6d_to_matrix` for proper rotations: the first two columns, (..., 6)."""
+    return torch.cat((R[..., :, 0], R[..., :, 1]), dim=-1)
+
+
+def geodesic_angle(R1: torch.Tensor, R2: torch.Tensor, eps: float = 1e-7) -> torch.Tensor:
+    """Geodesic distance (radians) between rotation batches: arccos((tr(R1 R2^T) - 1) / 2).
+
+    The cosine is clamped to [-1 + eps, 1 - eps] so the gradient stays finite.
+    """
+    cos = ((R1 * R2).sum(dim=(-2, -1)) - 1.0) * 0.5
+    return torch.acos(cos.clamp(-1.0 + eps, 1.0 - eps))
+
+
+def y_axis_angle(R1: torch.Tensor, R2: torch.Tensor, eps: float = 1e-7) -> torch.Tensor:
+    """Angle (radians) between the object y axes R1·e_y and R2·e_y: the distance for y-symmetric objects."""
+    cos = (R1[..., :, 1] * R2[..., :, 1]).sum(-1)
+    return torch.acos(cos.clamp(-1.0 + eps, 1.0 - eps))
+
+
+def symmetric_geodesic_angle(
+    R1: torch.Tensor, R2: torch.Tensor, symmetric: torch.Tensor, eps: float = 1e-7
+) -> torch.Tensor:
+    """Symmetry-aware rotation distance (radians), broadcast over leading dims.
+
+    Where ``symmetric`` is true the object is symmetric about its y axis and
+    the distance is the angle between the y axes (invariant to rotations of
+    either argument about its own y axis); elsewhere it is the full geodesic.
+    This is the rotation error of the NOCS protocol, used by both the matcher
+    and the rotation loss so that they agree.
+    """
+    full = geodesic_angle(R1, R2, eps)
+    sym = y_axis_angle(R1, R2, eps)
+    return torch.where(symmetric.to(torch.bool), sym, full)
+
+
+def rot_y(angle: float | np.ndarray) -> np.ndarray:
+    """Rotation matrix (..., 3, 3) about the y axis by ``angle`` radians (numpy)."""
+    a = np.asarray(angle, dtype=np.float64)
+    c, s = np.cos(a), np.sin(a)
+    o, z = np.ones_like(a), np.zeros_like(a)
+    return np.stack([np.stack([c, z, s], -1), np.stack([z, o, z], -1), np.stack([-s, z, c], -1)], -2)
+
+
+def rot_x(angle: float | np.ndarray) -> np.ndarray:
+    """Rotation matrix about the x axis (numpy)."""
+    a = np.asarray(angle, dtype=np.float64)
+    c, s = np.cos(a), np.sin(a)
+    o, z = np.ones_like(a), np.zeros_like(a)
+    return np.stack([np.stack([o, z, z], -1), np.stack([z, c, -s], -1), np.stack([z, s, c], -1)], -2)
+
+
+def rot_z(angle: float | np.ndarray) -> np.ndarray:
+    """Rotation matrix about the z axis (numpy)."""
+    a = np.asarray(angle, dtype=np.float64)
+    c, s = np.cos(a), np.sin(a)
+    o, z = np.ones_like(a), np.zeros_like(a)
+    return np.stack([np.stack([c, -s, z], -1), np.stack([s, c, z], -1), np.stack([z, z, o], -1)], -2)
+
+
+def random_rotation(rng: np.random.Generator, n: int | None = None) -> np.ndarray:
+    """Uniformly random rotation(s) from unit quaternions (numpy)."""
+    q = rng.normal(size=(1 if n is None else n, 4))
+    q /= np.linalg.norm(q, axis=1, keepdims=True)
+    w, x, y, z = q.T
+    R = np.stack(
+        [
+            np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)], -1),
+            np.stack([2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)], -1),
+            np.stack([2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)], -1),
+        ],
+        -2,
+    )
+    return R[0] if n is None else R
+
+
+def is_rotation(R: np.ndarray, atol: float = 1e-4) -> np.ndarray:
+    """Whether each (..., 3, 3) matrix is orthonormal with det +1 (within ``atol``); NaN gives False."""
+    R = np.asarray(R, dtype=np.float64)
+    eye = np.eye(3)
+    ortho = np.abs(np.einsum("...ji,...jk->...ik", R, R) - eye).max(axis=(-2, -1)) <= atol
+    det = np.abs(np.linalg.det(R) - 1.0) <= atol
+    return ortho & det & np.isfinite(R).all(axis=(-2, -1))
+
+
+def rotation_angle_deg(R1: np.ndarray, R2: np.ndarray) -> np.ndarray:
+    """Geodesic angle in degrees between numpy rotation batches (clipped arccos)."""
+    cos = (np.einsum("...ij,...ij->...", R1, R2) - 1.0) / 2.0
+    return np.degrees(np.arccos(np.clip(cos, -1.0, 1.0)))
+
+
+__all__ = [
+    "rot6d_to_matrix",
+    "matrix_to_rot6d",
+    "geodesic_angle",
+    "y_axis_angle",
+    "symmetric_geodesic_angle",
+    "rot_x",
+    "rot_y",
+    "rot_z",
+    "random_rotation",
+    "is_rotation",
+    "rotation_angle_deg",
+]
+
