@@ -1,0 +1,274 @@
+"""The paper's tables from metrics files: Markdown, CSV and LaTeX, ours beside the paper's.
+
+:data:`TABLE_TARGETS` is the one place that says which result file fills which row:
+``table name -> [(row label, result file relative to the metrics folder), ...]``. The
+workflow imports it to know which files to produce. Ablation rows are the variant names of
+``params.yaml`` (``variants:``), their files ``ablation/<table>/<variant>.json``.
+
+For every row the rendered table shows the paper's numbers, ours (with the protocol that the
+metrics file records) and the difference ours - paper; a row whose file does not exist says
+"not run" (and names the file). Baselines appear with the paper's numbers only.
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Mapping
+
+from ..io import DataError, write_text_atomic
+from . import paper_numbers as P
+
+# --------------------------------------------------------------------------- which file fills which row
+
+TABLE_TARGETS: dict[str, list[tuple[str, str]]] = {
+    "table2_comparison": [
+        ("CAMERA25 | YOPO R50", "camera25_r50.json"),
+        ("CAMERA25 | YOPO Swin-L", "camera25_swinl.json"),
+        ("REAL275 | YOPO R50", "real275_r50.json"),
+        ("REAL275 | YOPO Swin-L", "real275_swinl_joint.json"),  # joint CAMERA+REAL training only
+        ("REAL275 | YOPO Swin-L*", "real275_swinl.json"),  # + REAL275 fine-tuning (the final model)
+    ],
+    "table3_components": [(v, f"ablation/table3_components/{v}.json") for v in P.TABLE3],
+    "table4_matching": [(v, f"ablation/table4_matching/{v}.json") for v in P.TABLE4],
+    "table5_box_conditioning": [(v, f"ablation/table5_box_conditioning/{v}.json") for v in P.TABLE5],
+    "table6_box_supervision": [(v, f"ablation/table6_box_supervision/{v}.json") for v in P.TABLE6],
+    "table7_rgbd_housecat": [
+        ("REAL275 | RGB | YOPO (Ours)", "real275_swinl.json"),
+        ("HouseCat6D | RGB | YOPO (Ours)", "housecat6d_swinl.json"),
+    ],
+    "inference_time": [
+        ("R50", "bench/inference_r50.json"),
+        ("Swin-L", "bench/inference_swinl.json"),
+    ],
+}
+
+#: Protocol the paper's numbers of each table are compared under (our files record theirs).
+TABLE_PROTOCOL: dict[str, str] = {
+    "table2_comparison": "nocs", "table3_components": "nocs", "table4_matching": "nocs",
+    "table5_box_conditioning": "nocs", "table6_box_supervision": "nocs", "table7_rgbd_housecat": "nocs/housecat",
+}
+
+INFERENCE_KEYS = ("total_ms", "fps", "backbone_ms", "transformer_ms", "pose_head_ms")
+"""Keys read from an inference-time JSON (``bench/inference_*.json``); ``device`` is shown too."""
+
+
+@dataclass
+class Row:
+    section: str
+    label: str
+    source: str  # "paper", "ours", "delta"
+    protocol: str
+    file: str
+    cells: dict[str, float | str | None] = field(default_factory=dict)
+
+
+@dataclass
+class Table:
+    name: str
+    title: str
+    metrics: tuple[str, ...]
+    rows: list[Row]
+    notes: list[str]
+
+
+TITLES = {
+    "table2_comparison": "Table 2: comparison on CAMERA25 and REAL275 (RGB only)",
+    "table3_components": "Table 3: component ablation on REAL275",
+    "table4_matching": "Table 4: 3D-aware matching cost and loss weights on REAL275",
+    "table5_box_conditioning": "Table 5: box-conditioned prediction heads on REAL275",
+    "table6_box_supervision": "Table 6: direct 2D boxes vs projected cuboids on REAL275",
+    "table7_rgbd_housecat": "Table 7: RGB and RGB-D methods on REAL275 and HouseCat6D",
+    "inference_time": "Inference time per image",
+}
+
+
+def _load(source: Path | Mapping[str, Any], rel: str) -> dict[str, Any] | None:
+    if isinstance(source, Mapping):
+        return source.get(rel)
+    path = Path(source) / rel
+    if not path.is_file():
+        return None
+    try:
+        return json.loads(path.read_text(encoding="utf-8"))
+    except json.JSONDecodeError as exc:
+        raise DataError(f"{path}: not valid JSON ({exc})") from None
+
+
+def _metric_rows(section: str, label: str, paper: Mapping[str, float | None] | None, metrics: tuple[str, ...],
+                 rel: str | None, source: Path | Mapping[str, Any], expected_protocol: str) -> list[Row]:
+    rows = []
+    if paper is not None:
+        rows.append(Row(section, label, "paper", "paper", "", {m: paper.get(m) for m in metrics}))
+    if rel is None:
+        return rows
+    data = _load(source, rel)
+    if data is None:
+        rows.append(Row(section, label, "ours", "-", rel, {m: "not run" for m in metrics}))
+        return rows
+    mean = data.get("mean")
+    if not isinstance(mean, Mapping):
+        raise DataError(f"{rel}: field mean missing (not a metrics file)")
+    proto = str(data.get("protocol", "?"))
+    if expected_protocol and proto not in expected_protocol.split("/"):
+        proto += f" (paper table: {expected_protocol})"
+    ours = {m: mean.get(m) for m in metrics}
+    rows.append(Row(section, label, "ours", proto, rel, ours))
+    if paper is not None:
+        delta = {m: (None if ours[m] is None or paper.get(m) is None else float(ours[m]) - float(paper[m]))
+                 for m in metrics}
+        rows.append(Row(section, label, "delta", "", rel, delta))
+    return rows
+
+
+def _variant_descriptions() -> dict[str, str]:
+    """Row text of each ablation variant from params.yaml (best effort; empty if unreadable)."""
+    try:
+        import yaml
+
+        from ..config import DEFAULT_PARAMS
+
+        variants = yaml.safe_load(Path(DEFAULT_PARAMS).read_text(encoding="utf-8")).get("variants", {}) or {}
+        return {k: str(v.get("row", "")).replace(" | ", ", ") for k, v in variants.items() if isinstance(v, Mapping)}
+    except Exception:  # noqa: BLE001 - descriptions are cosmetic
+        return {}
+
+
+def build_tables(source: str | Path | Mapping[str, Any]) -> list[Table]:
+    """All tables as :class:`Table` objects; ``source`` is a metrics folder or {relative file: metrics}."""
+    src = source if isinstance(source, Mapping) else Path(source)
+    files = {name: dict(targets) for name, targets in TABLE_TARGETS.items()}
+    desc = _variant_descriptions()
+    tables: list[Table] = []
+    # Table 2
+    rows: list[Row] = []
+    for ds in ("CAMERA25", "REAL275"):
+        for label, paper in P.TABLE2[ds].items():
+            rel = files["table2_comparison"].get(f"{ds} | {label}")
+            if rel is None and all(v is None for v in paper.values()):
+                continue
+            rows += _metric_rows(ds, label, paper, P.T2_METRICS, rel, src, "nocs")
+    tables.append(Table("table2_comparison", TITLES["table2_comparison"], P.T2_METRICS, rows, [
+        "Our rows use the metrics file's protocol (nocs = object-deformnet compute_mAP, the DMSR/MonoDiff9D family). "
+        "The paper does not state its evaluation code; LaPose and GIVEPose report the strict (eval_utils_cass) protocol.",
+        "YOPO Swin-L = joint CAMERA+REAL training; YOPO Swin-L* = + REAL275 fine-tuning.",
+    ]))
+    # Tables 3-6
+    for name, paper_rows in (("table3_components", P.TABLE3), ("table4_matching", P.TABLE4),
+                             ("table5_box_conditioning", P.TABLE5), ("table6_box_supervision", P.TABLE6)):
+        rows = []
+        for variant, rel in TABLE_TARGETS[name]:
+            label = f"{variant} ({desc[variant]})" if desc.get(variant) else variant
+            rows += _metric_rows("REAL275", label, paper_rows.get(variant), P.T2_METRICS, rel, src, "nocs")
+        tables.append(Table(name, TITLES[name], P.T2_METRICS, rows,
+                            ["Rows are params.yaml variants; results from ablation/<table>/<variant>.json."]))
+    # Table 7
+    rows = []
+    for ds, metrics, proto in (("REAL275", P.T7_REAL_METRICS, "nocs"), ("HouseCat6D", P.T7_HOUSECAT_METRICS, "housecat")):
+        for label, paper in P.TABLE7[ds].items():
+            rel = files["table7_rgbd_housecat"].get(f"{ds} | {label}")
+            rows += _metric_rows(ds, label, paper, metrics, rel, src, proto)
+    all7 = tuple(dict.fromkeys(P.T7_REAL_METRICS + P.T7_HOUSECAT_METRICS))
+    tables.append(Table("table7_rgbd_housecat", TITLES["table7_rgbd_housecat"], all7, rows, [
+        "REAL275 rows: IoU25 not in the paper; HouseCat6D rows: IoU75 not in the paper (shown as -).",
+        "HouseCat6D uses the housecat protocol (VI-Net evaluate_housecat: 10 classes, bottle/can/glass symmetric).",
+    ]))
+    # inference time
+    rows = []
+    for label, rel in TABLE_TARGETS["inference_time"]:
+        rows.append(Row("", label, "paper", P.INFERENCE_DEVICE, "", dict(P.INFERENCE_MS[label])))
+        data = _load(src, rel)
+        if data is None:
+            rows.append(Row("", label, "ours", "-", rel, {k: "not run" for k in INFERENCE_KEYS}))
+            continue
+        ours = {k: data.get(k) for k in INFERENCE_KEYS}
+        rows.append(Row("", label, "ours", str(data.get("device", "?")), rel, ours))
+        rows.append(Row("", label, "delta", "", rel, {
+            k: (None if ours[k] is None or P.INFERENCE_MS[label].get(k) is None
+                else float(ours[k]) - float(P.INFERENCE_MS[label][k])) for k in INFERENCE_KEYS}))
+    tables.append(Table("inference_time", TITLES["inference_time"], INFERENCE_KEYS, rows,
+                        ["The protocol column holds the device for timing rows."]))
+    return tables
+
+
+# --------------------------------------------------------------------------- rendering
+
+
+def _fmt(v: float | str | None, source: str) -> str:
+    if v is None:
+        return "-"
+    if isinstance(v, str):
+        return v
+    return f"{v:+.1f}" if source == "delta" else f"{v:.1f}"
+
+
+def to_markdown(t: Table) -> str:
+    head = ["row", "source", "protocol / device", *t.metrics]
+    lines = [f"## {t.title}", "", "| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for r in t.rows:
+        label = f"{r.section} {r.label}".strip()
+        src = {"paper": "paper", "ours": "ours", "delta": "Δ ours−paper"}[r.source]
+        lines.append("| " + " | ".join([label, src, r.protocol] + [_fmt(r.cells.get(m), r.source) for m in t.metrics]) + " |")
+    missing = sorted({r.file for r in t.rows if r.source == "ours" and r.protocol == "-"})
+    lines.append("")
+    lines += [f"- {n}" for n in t.notes]
+    if missing:
+        lines.append(f"- Not run yet (file missing): {', '.join(missing)}")
+    return "\n".join(lines) + "\n"
+
+
+def to_csv(t: Table) -> str:
+    buf = io.StringIO()
+    w = csv.writer(buf, lineterminator="\n")
+    w.writerow(["table", "section", "row", "source", "protocol", "file", *t.metrics])
+    for r in t.rows:
+        w.writerow([t.name, r.section, r.label, r.source, r.protocol, r.file]
+                   + ["" if r.cells.get(m) is None else r.cells.get(m) for m in t.metrics])
+    return buf.getvalue()
+
+
+def _tex(s: str) -> str:
+    for a, b in (("\\", r"\textbackslash{}"), ("_", r"\_"), ("%", r"\%"), ("&", r"\&"), ("#", r"\#"),
+                 ("*", r"$^*$"), ("Δ", r"$\Delta$"), ("−", "-")):
+        s = s.replace(a, b)
+    return s
+
+
+def to_latex(t: Table) -> str:
+    cols = "ll" + "l" + "r" * len(t.metrics)
+    lines = [r"\begin{table}[t]", r"\centering", rf"\caption{{{_tex(t.title)}}}", rf"\begin{{tabular}}{{{cols}}}",
+             r"\toprule", " & ".join(["Row", "Source", "Protocol"] + [_tex(m) for m in t.metrics]) + r" \\", r"\midrule"]
+    for r in t.rows:
+        cells = [_fmt(r.cells.get(m), r.source) for m in t.metrics]
+        cells = ["--" if c == "-" else ("n/r" if c == "not run" else c) for c in cells]
+        lines.append(" & ".join([_tex(f"{r.section} {r.label}".strip()), _tex(r.source), _tex(r.protocol)] + cells)
+                     + r" \\")
+    lines += [r"\bottomrule", r"\end{tabular}", r"\end{table}"]
+    return "\n".join(lines) + "\n"
+
+
+def render_tables(metrics_dir_or_mapping: str | Path | Mapping[str, Any], out_dir: str | Path) -> dict[str, list[Path]]:
+    """Write ``<table>.md``, ``.csv`` and ``.tex`` for every table plus ``tables.md`` (all Markdown).
+
+    Returns {table name: [paths]}. Every file is written atomically.
+    """
+    out = Path(out_dir)
+    written: dict[str, list[Path]] = {}
+    md_all = []
+    for t in build_tables(metrics_dir_or_mapping):
+        md = to_markdown(t)
+        md_all.append(md)
+        paths = [out / f"{t.name}.md", out / f"{t.name}.csv", out / f"{t.name}.tex"]
+        for p, text in zip(paths, (md, to_csv(t), to_latex(t))):
+            write_text_atomic(p, text)
+        written[t.name] = paths
+    write_text_atomic(out / "tables.md", "# YOPO: paper tables, ours vs published\n\n" + "\n".join(md_all))
+    written["all"] = [out / "tables.md"]
+    return written
+
+
+__all__ = ["TABLE_TARGETS", "TABLE_PROTOCOL", "INFERENCE_KEYS", "Table", "Row", "build_tables", "render_tables",
+           "to_markdown", "to_csv", "to_latex"]

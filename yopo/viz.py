@@ -1,0 +1,136 @@
+"""Cuboid visualisation: predicted (red) and GT (green) 3D boxes with their axes, as PNGs.
+
+As in the paper's qualitative figure, every instance is drawn as the 12 edges of its posed
+metric cuboid projected with the camera intrinsics, plus its object axes (x red, y green,
+z blue, half the box extent long). Predictions below a score threshold are not drawn.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any, Mapping, Sequence
+
+import numpy as np
+
+from .categories import NOCS, CAMERA_INTRINSICS, REAL_INTRINSICS, CategorySet, intrinsics_matrix
+from .geometry.cuboids import CUBOID_EDGES, cuboid_corners, transform_points
+from .io import DataError, write_bytes_atomic
+
+PRED_COLOR = (0, 0, 255)  # BGR red
+GT_COLOR = (0, 200, 0)  # BGR green
+AXIS_COLORS = ((0, 0, 255), (0, 255, 0), (255, 0, 0))  # x, y, z in BGR
+
+
+def parse_intrinsics(text: str | Sequence[float] | np.ndarray) -> np.ndarray:
+    """K from ``"real"``, ``"camera"``, ``"fx,fy,cx,cy"`` or a 3x3 / 4-vector."""
+    if isinstance(text, str):
+        if text.lower() == "real":
+            return intrinsics_matrix(*REAL_INTRINSICS)
+        if text.lower() == "camera":
+            return intrinsics_matrix(*CAMERA_INTRINSICS)
+        try:
+            vals = [float(v) for v in text.split(",")]
+        except ValueError:
+            vals = []
+        if len(vals) != 4:
+            raise DataError(f"intrinsics: expected real, camera or fx,fy,cx,cy, got {text!r}")
+        return intrinsics_matrix(*vals)
+    a = np.asarray(text, dtype=np.float64)
+    return a if a.shape == (3, 3) else intrinsics_matrix(*a.reshape(4))
+
+
+def _project(points: np.ndarray, K: np.ndarray) -> np.ndarray:
+    uvw = points @ K.T
+    return uvw[..., :2] / uvw[..., 2:3]
+
+
+def draw_cuboid(image: np.ndarray, R: np.ndarray, t: np.ndarray, size: np.ndarray, K: np.ndarray,
+                color: tuple[int, int, int], thickness: int = 2, axes: bool = True) -> np.ndarray:
+    """Draw one posed cuboid (R, t in the OpenCV camera frame, metres) onto ``image`` in place."""
+    import cv2
+
+    corners = transform_points(cuboid_corners(size), R, t)
+    if np.any(corners[:, 2] <= 1e-3):
+        return image  # behind or at the camera: nothing sensible to draw
+    uv = np.round(_project(corners, K)).astype(np.int64)
+    for a, b in CUBOID_EDGES:
+        cv2.line(image, tuple(map(int, uv[a])), tuple(map(int, uv[b])), color, thickness, cv2.LINE_AA)
+    if axes:
+        ends = np.concatenate([np.zeros((1, 3)), np.diag(np.asarray(size, dtype=np.float64) / 2)])
+        pts = ends @ np.asarray(R).T + np.asarray(t)
+        if np.all(pts[:, 2] > 1e-3):
+            p = np.round(_project(pts, K)).astype(np.int64)
+            for k in range(3):
+                cv2.line(image, tuple(map(int, p[0])), tuple(map(int, p[k + 1])), AXIS_COLORS[k], thickness, cv2.LINE_AA)
+    return image
+
+
+def draw_record(image: np.ndarray, record: Mapping[str, Any], K: np.ndarray, score_threshold: float = 0.3,
+                categories: CategorySet = NOCS, labels: bool = True) -> np.ndarray:
+    """A copy of ``image`` with the record's GT (green) and predictions above threshold (red)."""
+    import cv2
+
+    out = np.ascontiguousarray(image.copy())
+    for R, t, s in zip(record["gt_R"], record["gt_t"], record["gt_size"]):
+        draw_cuboid(out, R, t, s, K, GT_COLOR)
+    keep = np.asarray(record["pred_scores"]) >= score_threshold
+    for c, sc, R, t, s in zip(np.asarray(record["pred_class_ids"])[keep], np.asarray(record["pred_scores"])[keep],
+                              np.asarray(record["pred_R"])[keep], np.asarray(record["pred_t"])[keep],
+                              np.asarray(record["pred_size"])[keep]):
+        draw_cuboid(out, R, t, s, K, PRED_COLOR)
+        if labels and t[2] > 1e-3:
+            u, v = _project(np.asarray(t)[None], K)[0]
+            cv2.putText(out, f"{categories.class_name(int(c))} {sc:.2f}", (int(u) + 3, int(v) - 3),
+                        cv2.FONT_HERSHEY_SIMPLEX, 0.4, PRED_COLOR, 1, cv2.LINE_AA)
+    return out
+
+
+def find_image(image_root: str | Path, image_id: str) -> Path | None:
+    """The colour image of ``image_id``: ``<root>/<id>_color.png`` (NOCS), ``<id>.png``/``.jpg`` or ``<id>``."""
+    root = Path(image_root)
+    for cand in (root / f"{image_id}_color.png", root / f"{image_id}.png", root / f"{image_id}.jpg", root / image_id):
+        if cand.is_file():
+            return cand
+    return None
+
+
+def write_png(path: str | Path, image: np.ndarray) -> None:
+    """Encode ``image`` (BGR uint8) as PNG and write it atomically."""
+    import cv2
+
+    ok, buf = cv2.imencode(".png", image)
+    if not ok:
+        raise DataError(f"{path}: PNG encoding failed")
+    write_bytes_atomic(path, buf.tobytes())
+
+
+def write_examples(records: Sequence[Mapping[str, Any]], image_root: str | Path, out_dir: str | Path, count: int,
+                   K: np.ndarray, categories: CategorySet = NOCS, score_threshold: float = 0.3,
+                   image_ids: Sequence[str] | None = None) -> list[Path]:
+    """Draw ``count`` records (evenly spread, or those named in ``image_ids``) into ``out_dir``.
+
+    Records whose image is not found under ``image_root`` are skipped. Returns written paths.
+    """
+    import cv2
+
+    out_dir = Path(out_dir)
+    if image_ids:
+        wanted = set(image_ids)
+        chosen = [r for r in records if str(r["image_id"]) in wanted]
+    else:
+        n = len(records)
+        idx = np.unique(np.linspace(0, n - 1, num=min(count, n)).round().astype(int)) if n and count > 0 else []
+        chosen = [records[i] for i in idx]
+    written = []
+    for rec in chosen:
+        path = find_image(image_root, str(rec["image_id"]))
+        if path is None:
+            continue
+        img = cv2.imread(str(path), cv2.IMREAD_COLOR)
+        if img is None:
+            raise DataError(f"{path}: not a readable image")
+        name = str(rec["image_id"]).replace("/", "_").replace("\\", "_") + "_cuboids.png"
+        target = out_dir / name
+        write_png(target, draw_record(img, rec, K, score_threshold, categories))
+        written.append(target)
+    return written
