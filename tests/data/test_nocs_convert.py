@@ -1,0 +1,107 @@
+"""NOCS converters: poses recovered against known ground truth (hand-made fixture and the synthetic generator)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from nocs_fixture import make_split
+from yopo.data.index import load_index
+from yopo.data.nocs import mug_shift, prepare_nocs
+from yopo.geometry.rotations import is_rotation, rotation_angle_deg
+
+CASES = [  # (flavour, split, dataset, rot tol deg, t tol cm, size tol mm)
+    ("real", "train", "real275", 1.5, 1.5, 0.5),  # PnP on rounded splats
+    ("camera", "train", "camera25", 0.6, 0.1, 1.5),  # Umeyama + RANSAC on mm depth
+    ("real", "test", "real275", 1e-3, 1e-6, 1e-3),  # copied from the result pickles
+    ("camera", "test", "camera25", 1e-3, 1e-6, 1e-3),
+]
+
+
+@pytest.mark.parametrize("flavour,split,dataset,rtol,ttol,stol", CASES)
+def test_fixture_poses_recovered(tmp_path, flavour, split, dataset, rtol, ttol, stol):
+    gt = make_split(tmp_path, flavour, split, n_frames=2)
+    rep = prepare_nocs(dataset, split, tmp_path, tmp_path / "idx", {"mug_convention": "nocs"}, progress=False)
+    ix = load_index(tmp_path / "idx")
+    assert len(ix) == rep["images_kept"] == 2
+    assert rep["instances_dropped"]["distractor"] == 2
+    assert (tmp_path / "idx" / "report.json").is_file()
+    for r in ix:
+        objs = {o.inst_id: o for o in gt[r.image_id]}
+        assert len(r) == len(objs)
+        assert np.allclose(r.K, ix[0].K)
+        assert is_rotation(r.R).all()
+        for k in range(len(r)):
+            o = objs[int(r.instance_id[k])]
+            assert r.class_id[k] == o.cls_id
+            assert rotation_angle_deg(r.R[k], o.R) < rtol
+            assert np.linalg.norm(r.t[k] - o.t) * 100 < ttol
+            assert np.abs(r.size[k] - o.s * o.extents).max() * 1000 < stol
+            assert bool(r.symmetric[k]) == (o.cls_id in (1, 2, 4) or (o.cls_id == 6 and split == "test"
+                                                                       and not o.handle_visible))
+            # the cuboid projects onto the mask box (within splatting slack)
+            assert np.abs(r.box_projected[k] - r.box_direct[k]).max() < 3.0
+
+
+def test_spd_mug_relabel(tmp_path):
+    gt = make_split(tmp_path, "real", "test", n_frames=3, seed=3)
+    prepare_nocs("real275", "test", tmp_path, tmp_path / "nocs", {"mug_convention": "nocs"}, progress=False)
+    prepare_nocs("real275", "test", tmp_path, tmp_path / "spd", {"mug_convention": "spd"}, progress=False)
+    a, b = load_index(tmp_path / "nocs"), load_index(tmp_path / "spd")
+    n_mugs = 0
+    for ra, rb in zip(a, b):
+        objs = {o.inst_id: o for o in gt[ra.image_id]}
+        for k in range(len(ra)):
+            o = objs[int(ra.instance_id[k])]
+            if o.cls_id != 6:
+                assert np.allclose(ra.t[k], rb.t[k]) and np.allclose(ra.size[k], rb.size[k])
+                continue
+            n_mugs += 1
+            pts = np.array([[x, y, z] for x in (-.5, .5) for y in (-.5, .5) for z in (-.5, .5)]) * o.extents
+            T0 = mug_shift(pts)
+            assert np.allclose(rb.t[k], o.t - o.s * o.R @ T0)  # T <- T - s R T0
+            assert np.allclose(rb.R[k], ra.R[k])
+            assert np.allclose(rb.size[k], o.s * 2 * np.abs(pts + T0).max(0))  # metric SPD size
+    assert n_mugs > 0
+
+
+@pytest.fixture(scope="module")
+def synthetic_root(tmp_path_factory):
+    synthetic = pytest.importorskip("yopo.data.synthetic")
+    root = tmp_path_factory.mktemp("synth")
+    for fl, sp, n in [("real", "train", 3), ("camera", "train", 3), ("real", "test", 2), ("camera", "test", 2)]:
+        synthetic.generate_dataset(root, fl, sp, n, seed=0)
+    return root
+
+
+@pytest.mark.parametrize("dataset,split,flavour,rtol,ttol", [
+    ("synthetic_real", "train", "real", 0.3, 0.2), ("synthetic_camera", "train", "camera", 0.3, 0.1),
+    ("synthetic_real", "test", "real", 1e-3, 1e-6), ("synthetic_camera", "test", "camera", 1e-3, 1e-6)])
+def test_synthetic_poses_recovered(synthetic_root, tmp_path, dataset, split, flavour, rtol, ttol):
+    from yopo.data.synthetic import render_scene
+
+    prepare_nocs(dataset, split, synthetic_root, tmp_path / "idx", {"mug_convention": "nocs"}, progress=False)
+    ix = load_index(tmp_path / "idx")
+    assert len(ix) > 0 and ix.num_instances > 0
+    for r in ix:
+        folder, frame = r.image_id.split("/")[-2:]
+        scene = int(folder.split("_")[1]) - 1 if flavour == "real" else int(folder)
+        gt = {g.inst_id: g for g in render_scene(0, flavour, split, scene, int(frame)).instances}
+        for k in range(len(r)):
+            g = gt[int(r.instance_id[k])]
+            assert g.class_id == r.class_id[k]
+            assert rotation_angle_deg(r.R[k], g.R) < rtol
+            assert np.linalg.norm(r.t[k] - g.t) * 100 < ttol
+            assert np.abs(r.size[k] - g.size).max() < 2e-3
+            assert np.array_equal(r.box_direct[k], np.asarray(g.bbox)[[1, 0, 3, 2]].astype(float))
+            if split == "test":
+                assert bool(r.handle_visible[k]) == bool(g.handle_visible)
+
+
+def test_parallel_prepare_is_identical(tmp_path):
+    make_split(tmp_path, "camera", "train", n_frames=3, seed=7)  # Umeyama + RANSAC: per-frame seeded RNG
+    prepare_nocs("camera25", "train", tmp_path, tmp_path / "w1", progress=False, workers=1)
+    prepare_nocs("camera25", "train", tmp_path, tmp_path / "w2", progress=False, workers=2)
+    a, b = load_index(tmp_path / "w1"), load_index(tmp_path / "w2")
+    assert a.images == b.images
+    assert all(np.array_equal(a.arrays[k], b.arrays[k]) for k in a.arrays)
