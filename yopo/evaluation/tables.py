@@ -28,7 +28,7 @@ TABLE_TARGETS: dict[str, list[tuple[str, str]]] = {
     "table2_comparison": [
         ("CAMERA25 | YOPO R50", "camera25_r50.json"),
         ("CAMERA25 | YOPO Swin-L", "camera25_swinl.json"),
-        ("REAL275 | YOPO R50", "real275_r50.json"),
+        ("REAL275 | YOPO R50", "real275_r50_joint.json"),  # joint training only, as the paper's Table 2
         ("REAL275 | YOPO Swin-L", "real275_swinl_joint.json"),  # joint CAMERA+REAL training only
         ("REAL275 | YOPO Swin-L*", "real275_swinl.json"),  # + REAL275 fine-tuning (the final model)
     ],

@@ -1,0 +1,74 @@
+"""Inference post-processing (issue 6 item 4): top-N selection, CW slices, records."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from yopo.geometry.rotations import random_rotation
+from yopo.postprocess import postprocess, to_prediction_records
+
+
+def _outputs(s=3):
+    rng = np.random.default_rng(0)
+    logits = torch.full((1, 4, 3), -5.0)
+    logits[0, 2, 1] = 3.0   # best: query 2 class 1
+    logits[0, 0, 0] = 2.0   # second: query 0 class 0
+    logits[0, 2, 0] = 1.0   # third: query 2 again, class 0
+    R = torch.as_tensor(random_rotation(rng, 4 * s), dtype=torch.float32).view(1, 4, s, 3, 3)
+    return {
+        "pred_logits": logits,
+        "pred_boxes": torch.tensor([[[0.5, 0.5, 0.2, 0.4]] * 4]),
+        "pred_rot": R,
+        "pred_size": torch.arange(4 * s * 3, dtype=torch.float32).view(1, 4, s, 3) + 1,
+        "pred_trans": torch.rand(1, 4, 3),
+    }
+
+
+def test_pairs_mode_top_n_threshold_and_class_slices():
+    out = _outputs()
+    det, = postprocess(out, torch.tensor([[480, 640]]), top_n=3, score_threshold=0.0)
+    assert det["class_ids"].tolist() == [2, 1, 1]  # 1-based
+    assert np.allclose(det["scores"], torch.sigmoid(torch.tensor([3.0, 2.0, 1.0])).numpy())
+    assert np.allclose(det["boxes"][0], [256, 144, 384, 336])  # xyxy pixels of 640 x 480
+    # CW: R and size of the detection's class slice
+    assert np.allclose(det["R"][0], out["pred_rot"][0, 2, 1].numpy())
+    assert np.allclose(det["R"][2], out["pred_rot"][0, 2, 0].numpy())
+    assert np.allclose(det["size"][1], out["pred_size"][0, 0, 0].numpy())
+    assert np.allclose(det["t"][0], out["pred_trans"][0, 2].numpy())
+    det2, = postprocess(out, [[480, 640]], top_n=10, score_threshold=0.5)
+    assert len(det2["scores"]) == 3  # sigmoid(1) = 0.73 >= 0.5 > sigmoid(-5)
+    det3, = postprocess(out, [[480, 640]], top_n=100)
+    assert len(det3["scores"]) == 12  # capped at queries x classes
+
+
+def test_argmax_mode_and_class_agnostic():
+    out = _outputs(s=1)
+    det, = postprocess(out, [[480, 640]], top_n=2, mode="argmax")
+    assert det["class_ids"].tolist() == [2, 1]
+    assert np.allclose(det["R"][0], out["pred_rot"][0, 2, 0].numpy())
+    with pytest.raises(ValueError):
+        postprocess(out, [[480, 640]], mode="nms")
+
+
+def test_records_validate_in_evaluation_format():
+    io = pytest.importorskip("yopo.evaluation.io")
+    out = _outputs()
+    det = postprocess(out, [[480, 640]], top_n=5)
+    rng = np.random.default_rng(1)
+    tgt = {
+        "image_id": "Real/test/scene_1/0000",
+        "labels": torch.tensor([1, 5]),
+        "R": torch.as_tensor(random_rotation(rng, 2), dtype=torch.float32),
+        "t": torch.tensor([[0.0, 0.0, 1.0], [0.1, 0.0, 0.8]]),
+        "size": torch.tensor([[0.1, 0.2, 0.1], [0.1, 0.1, 0.1]]),
+        "handle_visible": torch.tensor([True, False]),
+        "boxes": torch.tensor([[0.5, 0.5, 0.1, 0.1], [0.2, 0.2, 0.1, 0.1]]),
+        "size_hw": torch.tensor([480, 640]),
+    }
+    rec, = to_prediction_records(det, [tgt])
+    assert rec["gt_class_ids"].tolist() == [2, 6] and rec["gt_handle_visibility"].tolist() == [1, 0]
+    io.validate_record(rec)
+    with pytest.raises(ValueError):
+        to_prediction_records(det, [dict(tgt, image_id=None) | {}][:0])

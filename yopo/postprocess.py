@@ -1,0 +1,154 @@
+"""Inference post-processing: network outputs -> per-image 9D detections -> evaluation records.
+
+Selection (``mode``):
+
+* ``"pairs"`` (default, DINO's ``PostProcess``): scores = sigmoid(logits) over all
+  (query, class) pairs; the ``top_n`` best pairs per image are kept, so one query may appear
+  with several classes (each with that class's rotation/size slice when class-wise).
+* ``"argmax"``: one detection per query, with its best class; the ``top_n`` best queries.
+
+Then detections scored below ``score_threshold`` are dropped.  How many are kept matters:
+under the community (``nocs``) protocol every kept detection enters the per-class AP, and a
+low-scored duplicate of a true positive in another class is a false positive of that class,
+while more detections can also raise recall; ``evaluation.top_n`` / ``score_threshold`` in
+params.yaml set N and the threshold (DINO keeps 300 of 900 x 91; our default is 100).
+
+For each detection: the class id (**1-based**, the datasets' ids), its score, the 2D box in
+pixels (xyxy, scaled by the unpadded input size or by ``box_sizes``), R (3, 3), t (3,) metres
+from Eq. (back-projection), and the metric size (3,) — R and size from the slice of the
+detection's class when the heads are class-wise.
+"""
+
+from __future__ import annotations
+
+from typing import Any, Mapping, Sequence
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from .geometry.boxes import box_cxcywh_to_xyxy
+
+__all__ = ["postprocess", "to_prediction_records", "SELECT_MODES"]
+
+SELECT_MODES = ("pairs", "argmax")
+
+
+def _wh(sizes: Tensor) -> Tensor:
+    s = torch.as_tensor(sizes, dtype=torch.float32)
+    return torch.stack((s[:, 1], s[:, 0], s[:, 1], s[:, 0]), dim=-1)  # (B, 4) as W, H, W, H
+
+
+@torch.no_grad()
+def postprocess(
+    outputs: Mapping[str, Any],
+    image_sizes: Tensor | Sequence[Sequence[int]],
+    top_n: int = 100,
+    score_threshold: float = 0.0,
+    mode: str = "pairs",
+    box_sizes: Tensor | Sequence[Sequence[int]] | None = None,
+) -> list[dict[str, np.ndarray]]:
+    """Per-image detections from the final-layer outputs of :class:`yopo.model.yopo.YOPO`.
+
+    Args:
+        outputs: the model's dict (``pred_logits``, ``pred_boxes`` and, with the pose head,
+            ``pred_rot``, ``pred_trans``, ``pred_size``).
+        image_sizes: (B, 2) unpadded input (H, W) the boxes are normalised by.
+        top_n: detections kept per image (at most queries x classes, or queries).
+        score_threshold: minimum score kept.
+        mode: ``"pairs"`` or ``"argmax"`` (see the module docstring).
+        box_sizes: (B, 2) (H, W) to scale the 2D boxes to instead (e.g. the original image).
+
+    Returns per image a dict of numpy arrays (n detections, sorted by descending score):
+    ``class_ids`` (n,) int64 1-based, ``scores`` (n,), ``boxes`` (n, 4) xyxy pixels and, with
+    the pose head, ``R`` (n, 3, 3), ``t`` (n, 3) metres, ``size`` (n, 3) metres.
+    """
+    if mode not in SELECT_MODES:
+        raise ValueError(f"postprocess: mode {mode!r} not in {SELECT_MODES}")
+    logits = outputs["pred_logits"].float()
+    bsz, nq, nc = logits.shape
+    prob = logits.sigmoid()
+    scale = _wh(box_sizes if box_sizes is not None else image_sizes).to(logits.device)
+    boxes = box_cxcywh_to_xyxy(outputs["pred_boxes"].float()) * scale[:, None, :]
+    has_pose = "pred_rot" in outputs
+    results = []
+    for b in range(bsz):
+        if mode == "pairs":
+            k = min(int(top_n), nq * nc)
+            scores, idx = prob[b].flatten().topk(k)
+            q, c = idx // nc, idx % nc
+        else:
+            best, cls = prob[b].max(dim=-1)
+            k = min(int(top_n), nq)
+            scores, q = best.topk(k)
+            c = cls[q]
+        keep = scores >= score_threshold
+        scores, q, c = scores[keep], q[keep], c[keep]
+        res = {
+            "class_ids": (c + 1).cpu().numpy().astype(np.int64),
+            "scores": scores.cpu().numpy().astype(np.float64),
+            "boxes": boxes[b, q].cpu().numpy().astype(np.float64),
+        }
+        if has_pose:
+            rot, size = outputs["pred_rot"][b, q].float(), outputs["pred_size"][b, q].float()
+            s = rot.shape[1]
+            sl = c if s > 1 else torch.zeros_like(c)
+            ar = torch.arange(len(q), device=rot.device)
+            res["R"] = rot[ar, sl].cpu().numpy().astype(np.float64)
+            res["size"] = size[ar, sl].cpu().numpy().astype(np.float64)
+            res["t"] = outputs["pred_trans"][b, q].float().cpu().numpy().astype(np.float64)
+        results.append(res)
+    return results
+
+
+def _np(x: Any, dtype=np.float64) -> np.ndarray:
+    if isinstance(x, Tensor):
+        x = x.detach().cpu().numpy()
+    return np.asarray(x, dtype=dtype)
+
+
+def to_prediction_records(
+    detections: Sequence[Mapping[str, np.ndarray]],
+    targets: Sequence[Mapping[str, Any]],
+    image_ids: Sequence[str] | None = None,
+) -> list[dict[str, Any]]:
+    """Evaluation records (``yopo.evaluation.io.write_predictions``) from detections + targets.
+
+    The GT fields come from each target: ``labels`` (0-based, written 1-based as
+    ``gt_class_ids``), ``R``, ``t`` (metres), ``size`` (metres), ``handle_visible`` (default 1),
+    ``boxes`` (cxcywh normalised -> xyxy pixels by ``size_hw``, when present); the image id is
+    ``image_ids[i]`` or the target's ``image_id``.
+    """
+    if len(detections) != len(targets):
+        raise ValueError(f"to_prediction_records: {len(detections)} detections for {len(targets)} targets")
+    records = []
+    for i, (det, tgt) in enumerate(zip(detections, targets)):
+        if image_ids is not None:
+            image_id = image_ids[i]
+        elif "image_id" in tgt:
+            image_id = tgt["image_id"]
+        else:
+            raise ValueError(f"to_prediction_records: no image id for image {i} (pass image_ids or targets[i]['image_id'])")
+        if isinstance(image_id, Tensor):
+            image_id = image_id.item()
+        n = len(_np(tgt["labels"], np.int64))
+        rec = {
+            "image_id": str(image_id),
+            "gt_class_ids": _np(tgt["labels"], np.int64).reshape(n) + 1,
+            "gt_R": _np(tgt["R"]).reshape(n, 3, 3),
+            "gt_t": _np(tgt["t"]).reshape(n, 3),
+            "gt_size": _np(tgt["size"]).reshape(n, 3),
+            "gt_handle_visibility": _np(tgt.get("handle_visible", np.ones(n)), np.int64).reshape(n),
+            "pred_class_ids": det["class_ids"],
+            "pred_scores": det["scores"],
+            "pred_R": det.get("R", np.zeros((len(det["class_ids"]), 3, 3))),
+            "pred_t": det.get("t", np.zeros((len(det["class_ids"]), 3))),
+            "pred_size": det.get("size", np.zeros((len(det["class_ids"]), 3))),
+            "pred_boxes": det["boxes"],
+        }
+        if "boxes" in tgt and "size_hw" in tgt:
+            hw = _np(tgt["size_hw"]).reshape(2)
+            gb = box_cxcywh_to_xyxy(torch.as_tensor(_np(tgt["boxes"]).reshape(n, 4)))
+            rec["gt_boxes"] = gb.numpy() * np.array([hw[1], hw[0], hw[1], hw[0]])
+        records.append(rec)
+    return records

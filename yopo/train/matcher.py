@@ -1,0 +1,125 @@
+"""6D-aware Hungarian matcher (paper Eq. matching_cost; DINO's HungarianMatcher for the 2D part).
+
+Per image, the cost of assigning prediction q to ground truth g is
+
+    lambda_cls * C_cls + lambda_bbox * L1(b_q, b_g) + lambda_IoU * (-GIoU(b_q, b_g))
+        + lambda_trans * ||t_q - t_g||_2 + lambda_rot * geodesic_sym(R_q, R_g)
+
+with C_cls DINO's focal cost at the GT class, boxes in normalised cxcywh (L1) / xyxy (GIoU),
+t in metres and the symmetry-aware geodesic in radians
+(:func:`yopo.geometry.rotations.symmetric_geodesic_angle`: the angle between the y axes for
+targets flagged ``symmetric`` — bottle, bowl, can, and mugs whose handle is not visible —
+else the full geodesic; the rotation loss uses the same function).  Scale is not in the cost
+(paper).  ``use_3d_costs=False`` (MC off, Table 4) drops the last two terms; they are also
+skipped when the outputs carry no pose (plain DINO).  With class-wise rotation the R_q of a
+(q, g) pair is q's slice for g's class.  The assignment is scipy's ``linear_sum_assignment``.
+"""
+
+from __future__ import annotations
+
+from typing import Any, Mapping, Sequence
+
+import numpy as np
+import torch
+from scipy.optimize import linear_sum_assignment
+from torch import Tensor, nn
+
+from ..geometry.boxes import box_cxcywh_to_xyxy, generalized_box_iou
+from ..geometry.rotations import symmetric_geodesic_angle
+
+__all__ = ["HungarianMatcher6D", "build_matcher", "focal_class_cost", "pairwise_rotation_cost"]
+
+
+def focal_class_cost(logits: Tensor, tgt_labels: Tensor, alpha: float = 0.25, gamma: float = 2.0) -> Tensor:
+    """DINO's focal classification cost (N, G): pos - neg focal terms at each target's class."""
+    prob = logits.sigmoid()
+    neg = (1 - alpha) * prob.pow(gamma) * (-(1 - prob + 1e-8).log())
+    pos = alpha * (1 - prob).pow(gamma) * (-(prob + 1e-8).log())
+    return pos[:, tgt_labels] - neg[:, tgt_labels]
+
+
+def pairwise_rotation_cost(pred_rot: Tensor, tgt_R: Tensor, tgt_labels: Tensor, tgt_symmetric: Tensor) -> Tensor:
+    """Symmetry-aware geodesic (N, G) between every prediction and every target.
+
+    pred_rot (N, S, 3, 3) with S = num_classes (class-wise: the slice of the target's class is
+    used) or 1; tgt_R (G, 3, 3); tgt_labels (G,) 0-based; tgt_symmetric (G,) bool.
+    """
+    n, s = pred_rot.shape[:2]
+    g = tgt_R.shape[0]
+    if s == 1:
+        r = pred_rot[:, 0:1].expand(n, g, 3, 3)
+    else:
+        r = pred_rot[:, tgt_labels.long().clamp(0, s - 1)]  # (N, G, 3, 3)
+    return symmetric_geodesic_angle(r, tgt_R[None].to(r.dtype), tgt_symmetric.to(torch.bool)[None].expand(n, g))
+
+
+class HungarianMatcher6D(nn.Module):
+    """One-to-one assignment of predictions to targets; weights are Eq. (matching_cost)'s lambdas."""
+
+    def __init__(
+        self,
+        cost_class: float = 2.0,
+        cost_bbox: float = 5.0,
+        cost_giou: float = 2.0,
+        cost_trans: float = 5.0,
+        cost_rot: float = 2.0,
+        use_3d_costs: bool = True,
+        focal_alpha: float = 0.25,
+        focal_gamma: float = 2.0,
+    ) -> None:
+        super().__init__()
+        self.cost_class, self.cost_bbox, self.cost_giou = float(cost_class), float(cost_bbox), float(cost_giou)
+        self.cost_trans, self.cost_rot = float(cost_trans), float(cost_rot)
+        self.use_3d_costs = bool(use_3d_costs)
+        self.focal_alpha, self.focal_gamma = float(focal_alpha), float(focal_gamma)
+
+    def cost_matrix(self, outputs: Mapping[str, Tensor], b: int, target: Mapping[str, Tensor]) -> Tensor:
+        """The (Q, G) cost of image ``b`` (float, on the outputs' device)."""
+        logits = outputs["pred_logits"][b].float()
+        boxes = outputs["pred_boxes"][b].float()
+        labels = target["labels"].long().to(logits.device)
+        tboxes = target["boxes"].float().to(logits.device)
+        c = self.cost_class * focal_class_cost(logits, labels, self.focal_alpha, self.focal_gamma)
+        c = c + self.cost_bbox * torch.cdist(boxes, tboxes, p=1)
+        c = c - self.cost_giou * generalized_box_iou(box_cxcywh_to_xyxy(boxes), box_cxcywh_to_xyxy(tboxes))
+        if self.use_3d_costs and "pred_trans" in outputs and "pred_rot" in outputs:
+            t = outputs["pred_trans"][b].float()
+            c = c + self.cost_trans * torch.cdist(t, target["t"].float().to(t.device), p=2)
+            sym = target.get("symmetric")
+            if sym is None:
+                sym = torch.zeros(labels.shape, dtype=torch.bool)
+            c = c + self.cost_rot * pairwise_rotation_cost(
+                outputs["pred_rot"][b].float(), target["R"].float().to(t.device), labels, sym.to(t.device)
+            )
+        return c
+
+    @torch.no_grad()
+    def forward(self, outputs: Mapping[str, Any], targets: Sequence[Mapping[str, Tensor]]) -> list[tuple[Tensor, Tensor]]:
+        """Per image (prediction indices, target indices), int64 on the CPU, sorted by prediction."""
+        out = []
+        for b, target in enumerate(targets):
+            g = int(target["labels"].numel())
+            if g == 0:
+                out.append((torch.zeros(0, dtype=torch.long), torch.zeros(0, dtype=torch.long)))
+                continue
+            c = self.cost_matrix(outputs, b, target).cpu().numpy()
+            if not np.isfinite(c).all():
+                raise FloatingPointError(f"matcher: non-finite cost for image {b} (NaN/inf in predictions)")
+            i, j = linear_sum_assignment(c)
+            out.append((torch.as_tensor(i, dtype=torch.long), torch.as_tensor(j, dtype=torch.long)))
+        return out
+
+
+def build_matcher(params: Mapping[str, Any]) -> HungarianMatcher6D:
+    """The matcher from ``params['matcher']`` (full params dict) and the focal gamma of ``params['loss']``."""
+    m = params["matcher"]
+    return HungarianMatcher6D(
+        cost_class=m["cost_class"],
+        cost_bbox=m["cost_bbox"],
+        cost_giou=m["cost_giou"],
+        cost_trans=m["cost_trans"],
+        cost_rot=m["cost_rot"],
+        use_3d_costs=m["use_3d_costs"],
+        focal_alpha=m["focal_alpha"],
+        focal_gamma=params.get("loss", {}).get("focal_gamma", 2.0),
+    )
