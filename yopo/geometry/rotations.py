@@ -108,10 +108,11 @@ def random_rotation(rng: np.random.Generator, n: int | None = None) -> np.ndarra
 def is_rotation(R: np.ndarray, atol: float = 1e-4) -> np.ndarray:
     """Whether each (..., 3, 3) matrix is orthonormal with det +1 (within ``atol``); NaN gives False."""
     R = np.asarray(R, dtype=np.float64)
-    eye = np.eye(3)
-    ortho = np.abs(np.einsum("...ji,...jk->...ik", R, R) - eye).max(axis=(-2, -1)) <= atol
+    finite = np.isfinite(R).all(axis=(-2, -1))
+    R = np.where(finite[..., None, None], R, 0.0)  # keep det() quiet on NaN/inf input
+    ortho = np.abs(np.einsum("...ji,...jk->...ik", R, R) - np.eye(3)).max(axis=(-2, -1)) <= atol
     det = np.abs(np.linalg.det(R) - 1.0) <= atol
-    return ortho & det & np.isfinite(R).all(axis=(-2, -1))
+    return ortho & det & finite
 
 
 def rotation_angle_deg(R1: np.ndarray, R2: np.ndarray) -> np.ndarray:
