@@ -1,0 +1,1 @@
+"""Fault suite (issue 9): untrusted files, archives, interrupts, bad input."""
