@@ -1,0 +1,95 @@
+# COCO-DINO initialisation (paper: YOPO starts from DINO trained on COCO).
+#   resources/weights/<file>           a declared checkpoint of yopo.model.checkpoints.SOURCES,
+#                                      downloaded resumably and checksummed (rule fetch_coco_dino;
+#                                      the official IDEA files have no direct URL: put them there by
+#                                      hand from the DINO README's Google Drive folder, the rule then
+#                                      only verifies them)
+#   results/init/<backbone>_init.pth   YOPO's init: every transferable weight of COCO DINO, class
+#                                      heads + label encoder re-initialised for K classes, tgt_embed
+#                                      reduced 900 -> num_queries (first rows); .json = the report of
+#                                      keys loaded / reduced / re-initialised / new / ignored.
+#                                      The tiny (CPU) backbone starts from scratch (model.init.source).
+# Only argument choosing here: the work is done by `python -m yopo init`.
+import json as _json
+
+from yopo.model.checkpoints import SOURCES as _WEIGHT_SOURCES, default_source as _default_source  # noqa: E402
+
+_WEIGHT_FILES = {s.filename: name for name, s in _WEIGHT_SOURCES.items()}
+
+
+def init_variant(backbone):
+    return WF["backbones"][backbone]["variant"] or "base"
+
+
+def init_source(backbone):
+    """Declared source name (or 'scratch') of a backbone wildcard's init."""
+    v = init_variant(backbone)
+    m = apply_variant(config, None if v == "base" else v)["model"]
+    src = m["init"]["source"]
+    return _default_source(m["backbone"], m["num_feature_levels"]) if src == "auto" else src
+
+
+def init_weights(wildcards):
+    src = init_source(wildcards.backbone)
+    if src == "scratch":
+        return []
+    return [f"{config['paths']['resources']}/weights/{_WEIGHT_SOURCES[src].filename}"]
+
+
+def init_args(wildcards, input):
+    src = init_source(wildcards.backbone)
+    return "--from-scratch" if src == "scratch" else f"--source {src} --weights {input.weights[0]}"
+
+
+def init_model_config(wildcards):
+    v = init_variant(wildcards.backbone)
+    p = apply_variant(config, None if v == "base" else v)
+    return _json.dumps({"seed": p["seed"], "model": p["model"]}, sort_keys=True)
+
+
+wildcard_constraints:
+    weightfile="|".join(re.escape(f) for f in sorted(_WEIGHT_FILES)),
+
+
+rule fetch_coco_dino:
+    output:
+        protected(config["paths"]["resources"] + "/weights/{weightfile}"),
+    log:
+        "logs/init/fetch_{weightfile}.log",
+    benchmark:
+        "benchmarks/init/fetch_{weightfile}.tsv"
+    params:
+        py=PY,
+        source=lambda wc: _WEIGHT_FILES[wc.weightfile],
+    threads: 1
+    resources:
+        gpu=0,
+        mem_mb=1000,
+        runtime=120,
+    shell:
+        "{params.py} -m yopo init --fetch {params.source} --dest {output} 2>&1 | tee {log}"
+
+
+rule init_from_coco:
+    input:
+        weights=init_weights,
+    output:
+        ckpt="results/init/{backbone}_init.pth",
+        report="results/init/{backbone}_init.json",
+    log:
+        "logs/init/{backbone}.log",
+    benchmark:
+        "benchmarks/init/{backbone}.tsv"
+    params:
+        py=PY,
+        variant=lambda wc: init_variant(wc.backbone),
+        args=init_args,
+        config=init_model_config,  # a change of the model section re-runs the init
+    threads: 2
+    resources:
+        gpu=0,
+        mem_mb=lambda wc: 16000 if init_source(wc.backbone) != "scratch" else 2000,
+        runtime=30,
+    shell:
+        "OMP_NUM_THREADS={threads} {params.py} -m yopo init --params params.yaml --variant {params.variant}"
+        " {params.args} --out {output.ckpt} 2>&1 | tee {log}"
