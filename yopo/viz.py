@@ -115,6 +115,10 @@ def write_examples(records: Sequence[Mapping[str, Any]], image_root: str | Path,
 
     out_dir = Path(out_dir)
     if image_ids:
+        known = {str(r["image_id"]) for r in records}
+        missing = [i for i in image_ids if i not in known]
+        if missing:
+            raise DataError(f"image {missing[0]!r} is not in the predictions ({len(known)} images)")
         wanted = set(image_ids)
         chosen = [r for r in records if str(r["image_id"]) in wanted]
     else:

@@ -267,9 +267,6 @@ def test_extraction_killed_is_never_marked_complete_and_reruns(extraction_runs):
             assert got.get(name) == fp, f"extraction killed at rename {k}: {name} differs after the re-run"
 
 
-@pytest.mark.xfail(strict=True, raises=AssertionError,
-                   reason="yopo/data/download.py extract(): a killed run leaves its staging folder "
-                   "dest/.extract.<archive>.XXXX/ (a full partial copy) and the re-run does not remove it")
 def test_extraction_rerun_leaves_no_staging_folder(extraction_runs):
     reference, runs = extraction_runs
     for k, got in runs:
@@ -409,11 +406,6 @@ def test_synthetic_generation_killed_resumes(synth_runs):
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(strict=True, raises=AssertionError,
-                   reason="yopo/data/synthetic.py generate_scene(): a killed run leaves its temporary "
-                   "scene folder .scene_N.XXXX.tmp/ in the output; the re-run does not remove it, and "
-                   "yopo/data/download.py pack_synthetic() then packs the files inside it (it skips only "
-                   "dot-files, not files in dot-folders)")
 def test_synthetic_rerun_leaves_no_temporary_scene(synth_runs):
     reference, runs = synth_runs
     for k, got in runs:

@@ -26,11 +26,16 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from ..categories import CATEGORY_SETS
+    from ..io import DataError
     from ..evaluation.io import load_results
     from ..viz import parse_intrinsics, write_examples
 
     cats = CATEGORY_SETS[args.categories]
     records = load_results(args.inputs, categories=cats)
+    known = {str(r["image_id"]) for r in records}
+    for image_id in args.image_id or []:
+        if image_id not in known:
+            raise DataError(f"{', '.join(map(str, args.inputs))}: image {image_id!r} is not in the predictions")
     written = write_examples(records, args.image_root, args.out, args.count, parse_intrinsics(args.intrinsics),
                              cats, args.score_threshold, args.image_id)
     for p in written:

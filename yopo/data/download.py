@@ -27,7 +27,6 @@ import http.client
 import os
 import shutil
 import sys
-import tempfile
 import time
 import urllib.error
 import urllib.parse
@@ -35,7 +34,7 @@ import urllib.request
 from pathlib import Path
 from typing import IO, Any, Callable
 
-from ..io import DataError, safe_extract, write_json_atomic
+from ..io import DataError, clean_stale_temps, make_temp_dir, safe_extract, write_json_atomic
 
 CHUNK = 1 << 20
 
@@ -227,7 +226,9 @@ def extract(archive: str | os.PathLike, dest: str | os.PathLike, subdir: str = "
     archive, dest = Path(archive), Path(dest)
     target = dest / subdir if subdir else dest
     dest.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".extract.{archive.name}.", dir=dest))
+    # A killed earlier run leaves its staging folder behind: remove those of dead writers first.
+    clean_stale_temps(dest, recursive=False)
+    tmp = make_temp_dir(dest, f"extract.{archive.name}")
     try:
         files = safe_extract(archive, tmp)
         top = [p for p in tmp.iterdir()]
@@ -328,7 +329,8 @@ def pack_synthetic(src_roots: list[str | os.PathLike], flavour: str, out_dir: st
             base = r / folder
             if base.is_dir():
                 for f in base.rglob("*"):
-                    if f.is_file() and not f.name.startswith("."):
+                    # Dot-names are stamps and temporaries (a killed writer's staging folder).
+                    if f.is_file() and not any(p.startswith(".") for p in f.relative_to(base).parts):
                         files[f"{top}/{f.relative_to(base).as_posix()}"] = f
         if not files:
             continue

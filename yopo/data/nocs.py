@@ -269,8 +269,8 @@ class ModelLibrary:
             except (OSError, ValueError) as exc:
                 raise DataError(f"{p}: cannot read metric model size ({exc})") from None
             s = float(np.linalg.norm(dims))
-            if not np.isfinite(s) or s <= 0:
-                raise DataError(f"{p}: invalid metric size {dims.tolist()}")
+            if dims.size != 3 or not np.isfinite(dims).all() or np.any(dims <= 0):
+                raise DataError(f"{p}: invalid metric size {dims.tolist()} (need three positive extents in metres)")
             self._real_scale[model] = s
         return self._real_scale[model]
 

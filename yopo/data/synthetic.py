@@ -57,7 +57,6 @@ scene])`` and every model from its own sequence, so any subset of scenes can be
 
 from __future__ import annotations
 
-import contextlib
 import hashlib
 import json
 import math
@@ -65,7 +64,6 @@ import os
 import pickle
 import shutil
 import sys
-import tempfile
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -76,7 +74,7 @@ import numpy as np
 
 from ..categories import CAMERA_INTRINSICS, NOCS, NOCS_SYNSETS, REAL_INTRINSICS, intrinsics_matrix
 from ..geometry.rotations import rot_x, rot_y, rot_z
-from ..io import ConfigError, write_json_atomic, write_text_atomic
+from ..io import ConfigError, atomic_write, clean_stale_temps, make_temp_dir, write_json_atomic, write_text_atomic
 
 FLAVOURS = ("real", "camera")
 SPLITS = ("train", "test")
@@ -1299,16 +1297,8 @@ def _replace_bytes(path: Path, data: bytes) -> None:
     not fsynced: the generator's outputs are reproducible from the seed, so a power
     cut costs a re-run, while per-file fsyncs would cost more time than rendering.
     """
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as fh:
-            fh.write(data)
-        os.replace(tmp, path)
-    except BaseException:
-        with contextlib.suppress(FileNotFoundError):
-            os.unlink(tmp)
-        raise
+    with atomic_write(path, "wb", fsync=False) as fh:
+        fh.write(data)
 
 
 def _dump_pickle(path: Path, obj: Any) -> None:
@@ -1434,7 +1424,9 @@ def generate_scene(out_dir: str | os.PathLike, flavour: str, split: str, plan: _
     rng = scene_rng(seed, flavour, split, plan.index)
     layout = sample_layout(rng, pool, options, _frames_per_scene(flavour, options), K, width, height)
     root.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{plan.folder}.", suffix=".tmp", dir=root))
+    # A killed earlier run leaves its staging folder behind: remove those of dead writers first.
+    clean_stale_temps(root, recursive=False)
+    tmp = make_temp_dir(root, f"scene.{plan.folder}")
     frames = []
     try:
         for f in range(plan.frames):
@@ -1455,7 +1447,7 @@ def generate_scene(out_dir: str | os.PathLike, flavour: str, split: str, plan: _
                 _write_gt(out, flavour, split, plan, f, frame)
         (tmp / STAMP_NAME).write_text(json.dumps(stamp, indent=1) + "\n", encoding="utf-8")
         if final.exists():  # an incomplete or different scene: replace it
-            trash = Path(tempfile.mkdtemp(prefix=f".{plan.folder}.", suffix=".old", dir=root))
+            trash = make_temp_dir(root, f"old.{plan.folder}")
             os.replace(final, trash / "old")
             shutil.rmtree(trash, ignore_errors=True)
         os.replace(tmp, final)
@@ -1517,6 +1509,7 @@ def generate_dataset(out_dir: str | os.PathLike, flavour: str, split: str, num_i
     options = SceneOptions.from_mapping(scene_options)
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
+    clean_stale_temps(out)  # what killed earlier runs left behind (their writers are gone)
     plans = plan_scenes(flavour, int(num_images), options)
     t0 = time.perf_counter()
     done = written = skipped = 0

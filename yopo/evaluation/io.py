@@ -365,11 +365,15 @@ def load_results(paths: Iterable[str | os.PathLike], convention: str = "auto",
                  categories: CategorySet = NOCS) -> list[dict[str, Any]]:
     """All records from our ``.npz`` files and community ``.pkl`` files/folders, in order."""
     records: list[dict[str, Any]] = []
+    seen: dict[str, Path] = {}
     for f in result_files(paths):
-        if f.suffix == ".npz":
-            records.extend(read_predictions(f, categories))
-        else:
-            records.extend(read_result_pickle(f, convention, categories))
+        new = read_predictions(f, categories) if f.suffix == ".npz" else read_result_pickle(f, convention, categories)
+        for rec in new:
+            image_id = str(rec["image_id"])
+            if image_id in seen:
+                raise DataError(f"{f}: image {image_id!r} appears twice (also in {seen[image_id]})")
+            seen[image_id] = f
+        records.extend(new)
     return records
 
 
