@@ -62,7 +62,7 @@ def test_tables_render_ours_paper_delta_and_not_run(tmp_path):
     assert "| REAL275 YOPO Swin-L* | ours | nocs | 50.0 | 50.0 | 50.0 | 50.0 | 50.0 |" in md
     assert "| REAL275 YOPO Swin-L* | Δ ours−paper |  | -29.6 | +30.4 | -34.4 | -16.0 | -4.1 |" in md
     assert "| REAL275 YOPO R50 | ours | - | not run |" in md
-    assert "real275_r50.json" in md
+    assert "real275_r50_joint.json" in md
     csv_text = (tmp_path / "table7_rgbd_housecat.csv").read_text()
     assert "REAL275,RGB | YOPO (Ours),ours,nocs,real275_swinl.json" in csv_text
     tex = (tmp_path / "table3_components.tex").read_text()
@@ -85,7 +85,7 @@ def test_table_targets_cover_params_variants():
     names = {"table3": "table3_components", "table4": "table4_matching", "table5": "table5_box_conditioning",
              "table6": "table6_box_supervision"}
     for short, full in names.items():
-        in_params = {k for k, v in variants.items() if isinstance(v, dict) and v.get("table") == short}
+        in_params = {k for k, v in variants.items() if isinstance(v, dict) and v.get("table") in (short, full)}
         in_targets = {label for label, _ in TABLE_TARGETS[full]}
         assert in_params == in_targets, (full, in_params ^ in_targets)
     # every paper row has a target and vice versa

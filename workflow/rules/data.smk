@@ -89,6 +89,8 @@ PREPARE_ARGS = {
 
 
 rule data_download:
+    conda:
+        "../envs/yopo.yaml"
     """Fetch one archive: resume with HTTP Range, verify SHA-256 (sources.yaml), rename atomically."""
     input:
         sources=lambda wc: SOURCES_FILE[wc.group],
@@ -110,6 +112,8 @@ rule data_download:
 
 
 rule data_extract:
+    conda:
+        "../envs/yopo.yaml"
     """Extract one archive with yopo.io.safe_extract into data/<group>/<dest>; the marker is written last."""
     input:
         archive="data/raw/{group}/{archive}",
@@ -133,6 +137,8 @@ rule data_extract:
 
 
 rule data_prepare:
+    conda:
+        "../envs/yopo.yaml"
     """Convert one split (SPD rules for NOCS, toolbox layout for HouseCat6D) into an index + report.json."""
     input:
         markers=lambda wc: INDEX_MARKERS[wc.index_name],
@@ -158,6 +164,8 @@ rule data_prepare:
 
 
 rule data_synthetic_generate:
+    conda:
+        "../envs/yopo.yaml"
     """Render one synthetic split in the official NOCS layout (data.synthetic of params.yaml)."""
     output:
         directory("data/synthetic_src/{flavour}_{split}"),
@@ -178,6 +186,8 @@ rule data_synthetic_generate:
 
 
 rule data_synthetic_pack:
+    conda:
+        "../envs/yopo.yaml"
     """Pack the generated splits of a flavour into official-style zips + a file:// manifest (the 'server')."""
     input:
         lambda wc: [f"data/synthetic_src/{wc.flavour}_{sp}" for sp in SYNTH_SPLITS[wc.flavour]],

@@ -52,8 +52,10 @@ wildcard_constraints:
 
 
 rule fetch_coco_dino:
+    conda:
+        "../envs/yopo.yaml"
     output:
-        protected(config["paths"]["resources"] + "/weights/{weightfile}"),
+        protected(f"{config['paths']['resources']}/weights/{{weightfile}}"),
     log:
         "logs/init/fetch_{weightfile}.log",
     benchmark:
@@ -71,6 +73,8 @@ rule fetch_coco_dino:
 
 
 rule init_from_coco:
+    conda:
+        "../envs/yopo.yaml"
     input:
         weights=init_weights,
     output:
