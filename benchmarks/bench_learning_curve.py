@@ -1,0 +1,89 @@
+"""Learning curve of the CPU-sized model: held-out IoU25 / IoU50 / 10cm / 10deg10cm against
+training minutes (issue 7, item 6; not part of the demo).
+
+Trains the ``tiny`` variant (or ``--variant``) for a wall-clock budget (default 60 minutes of
+training; the held-out evaluations are excluded from the budget) and evaluates the held-out
+split every ``--eval-every-steps`` optimizer steps under the ``nocs`` protocol, then prints the
+curve and checks the targets (60 min: IoU25 >= 50 and 10cm >= 60; the demo budget of 20 min:
+IoU25 >= 35 and 10cm >= 50, read off the same curve at the last evaluation within 20 min).
+
+    OMP_NUM_THREADS=2 python benchmarks/bench_learning_curve.py \\
+        --train-index results/index/synthetic_camera_train results/index/synthetic_real_train \\
+        --val-index results/index/synthetic_real_test --out results/bench/learning_curve_tiny
+
+Outputs: the run folder (``metrics/eval.tsv`` is the curve, ``metrics/train.tsv`` the losses)
+and ``<out>/learning_curve.json``. ``--resume`` continues an interrupted benchmark run.
+Exit code 0 when the 60-minute targets are met, 1 otherwise (the figures are printed either way).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[1]
+TARGETS = {20.0: {"iou25": 35.0, "10cm": 50.0}, 60.0: {"iou25": 50.0, "10cm": 60.0}}
+SHOWN = ("iou25", "iou50", "10cm", "10deg10cm", "5deg5cm")
+
+
+def curve_report(rows: list[dict], budget: float) -> dict:
+    """Targets check: for each target horizon, the last evaluation at or before it."""
+    checks = {}
+    for horizon, want in TARGETS.items():
+        if horizon > budget + 1e-6:
+            continue
+        within = [r for r in rows if float(r["minutes"]) <= horizon + 0.5]
+        if not within:
+            checks[f"{horizon:g}min"] = {"reached": None, "targets": want, "met": False}
+            continue
+        r = within[-1]
+        got = {k: float(r[k]) for k in want}
+        checks[f"{horizon:g}min"] = {"at_minutes": float(r["minutes"]), "step": int(r["step"]), "reached": got,
+                                     "targets": want, "met": all(got[k] >= v for k, v in want.items())}
+    return checks
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--params", default=str(REPO / "params.yaml"))
+    ap.add_argument("--variant", default="tiny")
+    ap.add_argument("--train-index", nargs="+", required=True)
+    ap.add_argument("--val-index", required=True)
+    ap.add_argument("--out", required=True)
+    ap.add_argument("--minutes", type=float, default=60.0, help="training budget (train.max_minutes)")
+    ap.add_argument("--eval-every-steps", type=int, default=250)
+    ap.add_argument("--eval-max-images", type=int, default=None)
+    ap.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE")
+    ap.add_argument("--resume", action="store_true")
+    a = ap.parse_args(argv)
+    sys.path.insert(0, str(REPO))
+    from yopo.config import load_params
+    from yopo.io import write_json_atomic
+    from yopo.train.engine import run_training
+    from yopo.train.logging import read_eval_table
+
+    overrides = [f"train.max_minutes={a.minutes}", f"train.eval_every_steps={a.eval_every_steps}",
+                 # enough epochs that the budget, not the epoch count, ends the run
+                 "train.epochs=1000", *a.overrides]
+    if a.eval_max_images:
+        overrides.append(f"train.eval_max_images={a.eval_max_images}")
+    params = load_params(a.params, variant=a.variant, overrides=overrides)
+    res = run_training(params, a.train_index, a.out, val_index=a.val_index, resume=a.resume)
+    rows = read_eval_table(a.out)
+    print(f"\nheld-out {a.val_index} (protocol {params['evaluation']['protocol']}), variant {a.variant}:")
+    print("  minutes   step  " + "  ".join(f"{k:>9}" for k in SHOWN))
+    for r in rows:
+        print(f"  {float(r['minutes']):7.1f} {int(r['step']):6d}  " + "  ".join(f"{float(r.get(k, 'nan')):9.1f}" for k in SHOWN))
+    checks = curve_report(rows, a.minutes)
+    for name, c in checks.items():
+        print(f"  target {name}: {c.get('reached')} vs {c['targets']} -> {'MET' if c['met'] else 'NOT MET'}")
+    write_json_atomic(Path(a.out) / "learning_curve.json", {
+        "variant": a.variant, "minutes_budget": a.minutes, "steps": res.global_step, "epochs": res.epochs_done,
+        "curve": rows, "targets": checks, "overrides": overrides})
+    return 0 if all(c["met"] for c in checks.values()) and checks else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())

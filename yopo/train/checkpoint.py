@@ -1,0 +1,132 @@
+"""Atomic, resumable training checkpoints.
+
+A training checkpoint (``<run>/checkpoints/last.pt``) holds everything needed to continue a
+run exactly where it stopped: model, optimizer, learning-rate schedule, gradient scaler, EMA,
+the RNG states of python / numpy / torch / CUDA (per rank), the sampler position and the step
+counters. It contains only tensors and builtin containers/scalars, so it loads with
+``torch.load(weights_only=True)`` (:func:`yopo.io.safe_torch_load`): a checkpoint from
+elsewhere cannot run code.
+
+Writes go to a temporary file in the same folder, are fsynced and then renamed over the old
+file (:func:`yopo.io.atomic_write`). A crash, a ``SIGKILL`` or a full disk during the write
+leaves the previous checkpoint untouched and no partial file under the final name.
+"""
+
+from __future__ import annotations
+
+import errno
+import random
+from pathlib import Path
+from typing import Any, Mapping
+
+import numpy as np
+import torch
+
+from ..io import DataError, YopoError, atomic_write, safe_torch_load
+
+CHECKPOINT_FORMAT = "yopo-train-checkpoint"
+CHECKPOINT_VERSION = 1
+LAST_NAME = "last.pt"
+
+
+class CheckpointError(YopoError):
+    """A checkpoint could not be written or does not fit the current run."""
+
+
+# --------------------------------------------------------------------------- RNG states
+
+
+def capture_rng_state() -> dict[str, Any]:
+    """The global RNG states of this process as tensors and builtins (weights_only-safe)."""
+    version, internal, gauss = random.getstate()
+    kind, keys, pos, has_gauss, cached = np.random.get_state()
+    state: dict[str, Any] = {
+        "python": {"version": int(version), "internal": list(internal), "gauss": gauss},
+        "numpy": {"kind": str(kind), "keys": torch.from_numpy(np.asarray(keys, dtype=np.int64)),
+                  "pos": int(pos), "has_gauss": int(has_gauss), "cached": float(cached)},
+        "torch": torch.get_rng_state(),
+        "cuda": torch.cuda.get_rng_state_all() if torch.cuda.is_available() else [],
+    }
+    return state
+
+
+def restore_rng_state(state: Mapping[str, Any]) -> None:
+    """Inverse of :func:`capture_rng_state`."""
+    py = state["python"]
+    random.setstate((py["version"], tuple(py["internal"]), py["gauss"]))
+    npst = state["numpy"]
+    np.random.set_state((npst["kind"], npst["keys"].numpy().astype(np.uint32), npst["pos"],
+                         npst["has_gauss"], npst["cached"]))
+    torch.set_rng_state(state["torch"])
+    cuda = state.get("cuda") or []
+    if cuda and torch.cuda.is_available() and len(cuda) == torch.cuda.device_count():
+        torch.cuda.set_rng_state_all(cuda)
+
+
+# --------------------------------------------------------------------------- write / read
+
+
+def save_checkpoint(path: str | Path, state: Mapping[str, Any]) -> Path:
+    """Write ``state`` to ``path`` atomically (temporary file, fsync, rename).
+
+    Raises :class:`CheckpointError` naming the path when the write fails (e.g. disk full);
+    the previous file at ``path`` is then still the previous, complete checkpoint.
+    """
+    path = Path(path)
+    payload = dict(state)
+    payload.setdefault("format", CHECKPOINT_FORMAT)
+    payload.setdefault("version", CHECKPOINT_VERSION)
+    try:
+        with atomic_write(path, "wb") as fh:
+            torch.save(payload, fh)
+    except OSError as exc:
+        why = "disk full" if exc.errno in (errno.ENOSPC, errno.EDQUOT) else exc.strerror or str(exc)
+        kept = f"the previous checkpoint {path} is intact" if path.exists() else "no earlier checkpoint exists"
+        raise CheckpointError(f"{path}: could not write checkpoint ({why}); {kept}") from exc
+    return path
+
+
+def load_checkpoint(path: str | Path) -> dict[str, Any]:
+    """Load a training checkpoint safely (weights_only) and check its format marker."""
+    ckpt = safe_torch_load(path)
+    if not isinstance(ckpt, dict) or ckpt.get("format") != CHECKPOINT_FORMAT:
+        raise DataError(f"{path}: not a YOPO training checkpoint (missing format={CHECKPOINT_FORMAT!r})")
+    if int(ckpt.get("version", 0)) > CHECKPOINT_VERSION:
+        raise DataError(f"{path}: checkpoint version {ckpt['version']} is newer than this code ({CHECKPOINT_VERSION})")
+    return ckpt
+
+
+def remove_stale_temporaries(folder: str | Path) -> list[Path]:
+    """Delete temporary files a killed writer left behind (``.<name>.*.tmp`` of :func:`atomic_write`)."""
+    removed = []
+    for p in Path(folder).glob(".*.tmp"):
+        try:
+            p.unlink()
+            removed.append(p)
+        except FileNotFoundError:
+            pass
+    return removed
+
+
+def last_checkpoint(run_dir: str | Path) -> Path | None:
+    """``<run>/checkpoints/last.pt`` if it exists."""
+    p = Path(run_dir) / "checkpoints" / LAST_NAME
+    return p if p.is_file() else None
+
+
+def model_state_from_file(path: str | Path) -> dict[str, torch.Tensor]:
+    """The model weights of a file that is a training checkpoint, a final ``model.pt``,
+    an official DINO checkpoint (``{'model': ...}``) or a bare state dict."""
+    obj = safe_torch_load(path)
+    if isinstance(obj, dict):
+        for key in ("model", "state_dict"):
+            if key in obj and isinstance(obj[key], dict):
+                return obj[key]
+        if obj and all(isinstance(v, torch.Tensor) for v in obj.values()):
+            return obj
+    raise DataError(f"{path}: no model state dict found (expected a 'model' entry or a bare state dict)")
+
+
+def unwrap_model(model: torch.nn.Module) -> torch.nn.Module:
+    """The module inside a DistributedDataParallel / DataParallel wrapper."""
+    return getattr(model, "module", model)
