@@ -19,7 +19,7 @@ $(STAMP): pyproject.toml
 	@touch $(STAMP)
 
 demo: $(STAMP)
-	$(VENV)/bin/snakemake results/synthetic_tiny.json tables/synthetic.md -j $(JOBS) --config demo=1 -p
+	$(VENV)/bin/snakemake results/synthetic_tiny.json tables/synthetic.md --profile workflow/profiles/local --cores $(JOBS)
 
 test: $(STAMP)
 	@$(PY) -m pytest -q; rc=$$?; \

@@ -17,15 +17,27 @@ data:
     min_depth_pixels: 64      # SPD: drop instances with fewer valid depth pixels
     mug_convention: spd       # spd: mug origin on the symmetry axis (mug_meta) | nocs: original models
     broken_camera_val_mesh: dmsr   # dmsr: drop CAMERA-val images with bottle d3b53f56... | spd
+    ransac_iterations: 128    # NOCS/SPD estimateSimilarityTransform (CAMERA-train Umeyama + RANSAC)
+    ransac_inlier_fraction: 0.1   # inlier threshold as a fraction of the NOCS-map diameter
   synthetic:
     seed: 0
     width: 640
     height: 480
     real: {train: 48, test: 16}      # REAL-like flavour (REAL intrinsics, uint16 depth)
     camera: {train: 48, test: 0}     # CAMERA-like flavour (CAMERA intrinsics, RG-encoded depth)
-    min_objects: 1
+    min_objects: 1                   # NOCS-category objects per scene (inclusive range)
     max_objects: 6
-    max_distractors: 2
+    max_distractors: 2               # class-0 clutter objects per scene (0..max)
+    frames_per_scene: 10             # REAL-like views per scene_k folder (CAMERA folders always hold 10)
+    models_per_class: 8              # procedural model pool per category and split
+    camera_distance: [0.3, 1.5]      # metres from the camera to the look-at point on the table
+    camera_elevation_deg: [20, 70]   # viewing angle above the table plane
+    azimuth_sweep_deg: 35            # camera azimuth spread around a scene's base azimuth
+    handle_hidden_prob: 0.3          # a mug is turned with its handle away from the camera (~1/3 of mugs end up hidden)
+    handle_visible_min_fraction: 0.1 # handle visible when >= this fraction of its silhouette shows
+    depth_noise_mm: 0.0              # Gaussian noise on stored depth (0: exact)
+    color_noise_max: 3.0             # max std of colour pixel noise (8-bit units)
+    png_compression: 1               # cv2 PNG level 0-9 (generator speed vs. disk)
   loader:
     box_source: direct        # direct: 2D box from the mask | projected: box of the projected 3D cuboid (Table 6)
     num_workers: 2
@@ -45,6 +57,10 @@ model:
   dec_n_points: 4
   num_queries: 100            # YOPO reduces DINO's 900 queries to 100
   pe_temperature: 20          # image positional encoding temperature (IDEA DINO: 20)
+  pe_offset: 0.0              # added to the PE's cumulative pixel counts (IDEA DINO: 0; detrex: -0.5 with temperature 10000)
+  attn_impl: gather           # deformable-attention core: gather (fused, default) | grid_sample (reference formulation); numerically equal
+  init:
+    source: auto              # auto: official IDEA COCO-DINO of backbone/num_feature_levels (scratch for resnet_tiny) | scratch | a source of `python -m yopo init --list`
   dn:
     enabled: true
     number: 100
@@ -55,6 +71,9 @@ model:
     box_conditioning: [center, z]   # BC: any subset of center, z, rot, size (Table 5)
     class_wise: true                # CW: rotation and size outputs per class (Table 3)
     dn_pose_loss: true              # denoising queries also get pose losses (their GT is known)
+    detach_box: true                # the box fed to BC and Eq. (c_norm) carries no pose-loss gradient
+    depth_prior: 1.0                # initial depth (m) of every query (bias of the last depth layer)
+    size_prior: [0.15, 0.15, 0.15]  # initial metric size (m) of every query (bias of the last size layer)
 
 # ----------------------------------------------------------------------------- matching and losses
 matcher:                      # Eq. (matching cost); defaults from the paper
@@ -76,6 +95,7 @@ loss:                         # Eq. (L_total); defaults from the paper
   scale: 5.0
   focal_alpha: 0.25
   focal_gamma: 2.0
+  interm_coef: 1.0            # multiplies every proposal-stage (encoder top-K) weight (DINO interm_loss_coef)
 
 # ----------------------------------------------------------------------------- training
 train:
@@ -94,23 +114,78 @@ train:
     enabled: true             # Aug (Table 3): random pixel translations and horizontal flips
     hflip_prob: 0.5
     max_translate_px: 32
-  checkpoint_every_steps: 500
+    multiscale: null          # null: off (paper) | DINO-style list of shorter sides, e.g. [480, 512, 544]; K scaled
+    max_size: 1333            # longest side cap of multiscale (DINO)
+    exact_cut_boxes: true     # true: box of an object cut by a translation = box of its visible mask pixels
+                              # (decodes the mask for those images); false: the shifted box clipped (DETR crop)
+  amp_dtype: bfloat16         # bfloat16 (no grad scaler) | float16 (with a GradScaler)
+  lr_schedule: step           # step: DINO StepLR (lr_drop_epochs, lr_gamma) | cosine (to lr x min_lr_ratio)
+  min_lr_ratio: 0.0           # cosine only: final lr as a fraction of lr
+  warmup_steps: 0             # linear lr warm-up over the first optimizer steps (DINO: none)
+  ema: {enabled: false, decay: 0.9997}   # DINO use_ema=False; model.pt holds the EMA weights when on
+  checkpoint_every_steps: 500 # plus one at every epoch end (checkpoints/last.pt, atomic)
   log_every_steps: 20
+  eval_every_epochs: 1        # held-out evaluation (--val-index) every N epochs; 0: only after the last
+  eval_every_steps: 0         # ... and every N optimizer steps (learning curves); 0: off
+  eval_max_images: null       # null: the whole held-out split
+  max_minutes: null           # wall-clock training budget (the CPU demo); null: no limit
+  dvclive: false              # also log with dvclive (Live(dvcyaml=False)) when it is installed
 
 finetune:                     # RFT: fine-tuning on REAL275 from the joint checkpoint
   epochs: 12
   lr: 1.0e-4
+  lr_backbone: 1.0e-5
   lr_drop_epochs: [11]
+  warmup_steps: 0
 
 distributed:
   gpus_per_node: 4
   nodes: 1
+  find_unused_parameters: false   # DDP: set true only if some parameters get no gradient
 
 # ----------------------------------------------------------------------------- evaluation
 evaluation:
   protocol: nocs              # nocs (object-deformnet compute_mAP, headline) | strict (LaPose/GIVEPose) | housecat
   top_n: 100                  # predictions kept per image (changes pose mAP under the community protocol)
-  score_threshold: 0.0
+  score_threshold: 0.0         # predictions scored below are dropped before evaluation
+  convention: auto            # RTs of community result pickles: auto | srt ([sR|t] + normalised scales) | metric
+  viz_examples: 4             # images drawn (pred red / GT green cuboids) next to every evaluation
+  viz_score_threshold: 0.3    # predictions drawn from this score
+
+# ----------------------------------------------------------------------------- workflow (Snakemake DAG)
+# What each training run reads and how each test set is evaluated (workflow/rules/common.smk).
+# Names in lists are index folders results/index/<name>/ built by workflow/rules/data.smk.
+workflow:
+  suites:                     # a training recipe: joint stage, then optional RFT stage
+    nocs:                     # paper: 12 epochs on CAMERA25 + REAL275, then RFT on REAL275 (YOPO*)
+      joint: [camera25_train, real275_train]
+      finetune: [real275_train]
+      val: real275_test       # monitored only (loss curves); the last checkpoint is evaluated
+    housecat6d:               # paper: same schedule, lr 2e-4
+      joint: [housecat6d_train]
+      val: housecat6d_test
+      variant: housecat6d
+    synthetic:                # the embedded CPU default
+      joint: [synthetic_camera_train, synthetic_real_train]
+      finetune: [synthetic_real_train]
+      val: synthetic_real_test
+      variant: synthetic_demo # time budget of the CPU demo
+  test_sets:                  # results/<test set>_<backbone>.json evaluates the `final` stage
+    real275: {index: real275_test, suite: nocs, protocol: nocs, final: rft}
+    camera25: {index: camera25_test, suite: nocs, protocol: nocs, final: joint}
+    housecat6d: {index: housecat6d_test, suite: housecat6d, protocol: housecat, final: joint}
+    synthetic: {index: synthetic_real_test, suite: synthetic, protocol: nocs, final: rft}
+  backbones:                  # backbone wildcard -> variant applied first; gpu: launch with torchrun
+    r50: {variant: null, gpu: true, mem_mb: 64000, runtime_min: 2880}
+    swinl: {variant: swinl, gpu: true, mem_mb: 96000, runtime_min: 5760}
+    tiny: {variant: tiny, gpu: false, mem_mb: 4000, runtime_min: 60}
+  ablation_test_set: real275  # results/ablation/<table>/<variant>.json: joint model on this test set
+  viz_images: 4               # prediction PNGs drawn per evaluated model
+  bench:                      # inference-time breakdown (paper: RTX A6000, R50 49.7 ms, Swin-L 124.5 ms)
+    images: 100
+    warmup: 10
+    input_size: [640, 480]
+    batch_size: 1
 
 # ----------------------------------------------------------------------------- named variants
 # Each variant is a set of overrides applied on top of the values above
@@ -120,4 +195,330 @@ variants:
     description: CPU-sized YOPO for the embedded synthetic default (same architecture, small widths)
     overrides:
       model: {backbone: resnet_tiny, hidden_dim: 128, nheads: 4, enc_layers: 2, dec_layers: 3, dim_feedforward: 512, num_queries: 50}
-      train: {input_size: [320, 240], batch_size_per_gpu: 4, global_batch_size: 4, lr_backbone: 1.0e-4}
+      # schedule knobs for learning from scratch in a CPU budget: batch 2 (more updates per image seen),
+      # one lr for all parameters (the backbone is not pre-trained), short warm-up, drop near the end
+      train: {input_size: [320, 240], batch_size_per_gpu: 2, global_batch_size: 2, lr: 2.0e-4, lr_backbone: 2.0e-4,
+              warmup_steps: 50, epochs: 40, lr_drop_epochs: [35], max_minutes: 18, checkpoint_every_steps: 100,
+              log_every_steps: 10, eval_every_epochs: 10}
+  swinl:
+    description: Swin-L backbone (workflow backbone wildcard swinl; paper's YOPO Swin-L)
+    overrides:
+      model: {backbone: swinl}
+  housecat6d:
+    description: HouseCat6D schedule (paper, Experimental Settings - same schedule, lr twice the NOCS one)
+    overrides:
+      train: {lr: 2.0e-4}
+  synthetic_demo:
+    description: "Schedule of the embedded default (workflow suite synthetic, applied after tiny): the whole chain in <= 20 min on 2 CPU cores"
+    overrides:
+      train: {max_minutes: 11}
+      finetune: {epochs: 2, lr_drop_epochs: [1]}
+  # ------------------------------------------------------------------- paper ablations (Tables 3-7)
+  # One variant per table row (model II, issue 6). Every variant sets all the row's switches explicitly:
+  #   BC = model.pose_head.box_conditioning, Aug = train.augment.enabled, CW = model.pose_head.class_wise,
+  #   MC = matcher.use_3d_costs, lambda_rot/depth/scale = loss.rot/depth/scale, Box = data.loader.box_source,
+  #   backbone = model.backbone (R50 rows keep the base r50), RFT = `stage: rft` (the run's REAL275 fine-tuning stage is evaluated).
+  # WS (Table 3) = MC on + weights 5/50/50; WS off = MC off + 5/5/5: Table 3 rows 4 and 6 carry exactly
+  # the numbers of Table 4 rows 1 and 5. The text's final weights (scale 5) are the base loss section; the
+  # table chain (Table 3 row 6 = Table 4 row 5 = Table 5 row 2 = Table 6 R50 direct) used scale 50.
+  # `same_as` names a variant with the identical configuration (the same paper run).
+  t3_r50_baseline:
+    description: "Table 3 row 1: no box conditioning, no augmentation, class-agnostic heads, uniform weights, 2D-only matching"
+    table: table3_components
+    row: "R50 | BC - | Aug x | CW x | WS x | RFT x"
+    overrides:
+      model: {pose_head: {box_conditioning: [], class_wise: false}}
+      train: {augment: {enabled: false}}
+      matcher: {use_3d_costs: false}
+      loss: {rot: 5.0, depth: 5.0, scale: 5.0}
+      data: {loader: {box_source: direct}}
+  t3_r50_bc_center:
+    description: "Table 3 row 2: + box-conditioned centre"
+    table: table3_components
+    row: "R50 | BC center | Aug x | CW x | WS x | RFT x"
+    overrides:
+      model: {pose_head: {box_conditioning: [center], class_wise: false}}
+      train: {augment: {enabled: false}}
+      matcher: {use_3d_costs: false}
+      loss: {rot: 5.0, depth: 5.0, scale: 5.0}
+      data: {loader: {box_source: direct}}
+  t3_r50_bc_center_aug:
+    description: "Table 3 row 3: + augmentation"
+    table: table3_components
+    row: "R50 | BC center | Aug v | CW x | WS x | RFT x"
+    overrides:
+      model: {pose_head: {box_conditioning: [center], class_wise: false}}
+      train: {augment: {enabled: true}}
+      matcher: {use_3d_costs: false}
+      loss: {rot: 5.0, depth: 5.0, scale: 5.0}
+      data: {loader: {box_source: direct}}
+  t3_r50_bc_center_aug_cw:
+    description: "Table 3 row 4: + class-wise heads (numbers = Table 4 row 1)"
+    table: table3_components
+    row: "R50 | BC center | Aug v | CW v | WS x | RFT x"
+    same_as: t4_r50_mc_off_rot5_depth5_scale5
+    overrides:
+      model: {pose_head: {box_conditioning: [center], class_wise: true}}
+      train: {augment: {enabled: true}}
+      matcher: {use_3d_costs: false}
+      loss: {rot: 5.0, depth: 5.0, scale: 5.0}
+      data: {loader: {box_source: direct}}
+  t3_r50_bc_center_aug_ws:
+    description: "Table 3 row 5: weight scaling without class-wise heads (WS = 3D matching + 5/50/50, as Table 3 row 6 = Table 4 row 5)"
+    table: table3_components
+    row: "R50 | BC center | Aug v | CW x | WS v | RFT x"
+    overrides:
+      model: {pose_head: {box_conditioning: [center], class_wise: false}}
+      train: {augment: {enabled: true}}
+      matcher: {use_3d_costs: true}
+      loss: {rot: 5.0, depth: 50.0, scale: 50.0}
+      data: {loader: {box_source: direct}}
+  t3_r50_bc_center_aug_cw_ws:
+    description: "Table 3 row 6: class-wise + weight scaling (numbers = Table 4 row 5, Table 5 row 2, Table 6 R50 direct)"
+    table: table3_components
+    row: "R50 | BC center | Aug v | CW v | WS v | RFT x"
+    same_as: t4_r50_mc_on_rot5_depth50_scale50
+    overrides:
+      model: {pose_head: {box_conditioning: [center], class_wise: true}}
+      train: {augment: {enabled: true}}
+      matcher: {use_3d_costs: true}
+      loss: {rot: 5.0, depth: 50.0, scale: 50.0}
+      data: {loader: {box_source: direct}}
+  t3_r50_final:
+    description: "Table 3 row 7 (shaded, Table 1 YOPO R50): box-conditioned centre and depth (numbers = Table 5 row 5)"
+    table: table3_components
+    row: "R50 | BC center, z | Aug v | CW v | WS v | RFT x"
+    same_as: t5_r50_bc_center_z
+    overrides:
+      model: {pose_head: {box_conditioning: [center, z], class_wise: true}}
+      train: {augment: {enabled: true}}
+      matcher: {use_3d_costs: true}
+      loss: {rot: 5.0, depth: 50.0, scale: 50.0}
+      data: {loader: {box_source: direct}}
+  t3_r50_final_rft:
+    description: "Table 3 row 8: the final R50 model fine-tuned on REAL275 (evaluated after the rft stage)"
+    table: table3_components
+    row: "R50 | BC center, z | Aug v | CW v | WS v | RFT v"
+    stage: rft
+    overrides:
+      model: {pose_head: {box_conditioning: [center, z], class_wise: true}}
+      train: {augment: {enabled: true}}
+      matcher: {use_3d_costs: true}
+      loss: {rot: 5.0, depth: 50.0, scale: 50.0}
+      data: {loader: {box_source: direct}}
+  t3_swinl_final:
+    description: "Table 3 row 9 (shaded, Table 1 YOPO Swin-L): the final configuration with Swin-L"
+    table: table3_components
+    row: "Swin-L | BC center, z | Aug v | CW v | WS v | RFT x"
+    overrides:
+      model: {backbone: swinl, pose_head: {box_conditioning: [center, z], class_wise: true}}
+      train: {augment: {enabled: true}}
+      matcher: {use_3d_costs: true}
+      loss: {rot: 5.0, depth: 50.0, scale: 50.0}
+      data: {loader: {box_source: direct}}
+  t3_swinl_final_rft:
+    description: "Table 3 row 10 (shaded, Table 1 YOPO Swin-L*, Table 7 REAL275 YOPO): Swin-L fine-tuned on REAL275"
+    table: table3_components
+    row: "Swin-L | BC center, z | Aug v | CW v | WS v | RFT v"
+    stage: rft
+    overrides:
+      model: {backbone: swinl, pose_head: {box_conditioning: [center, z], class_wise: true}}
+      train: {augment: {enabled: true}}
+      matcher: {use_3d_costs: true}
+      loss: {rot: 5.0, depth: 50.0, scale: 50.0}
+      data: {loader: {box_source: direct}}
+  t4_r50_mc_off_rot5_depth5_scale5:
+    description: "Table 4 row 1: 3D matching cost off, loss weights rot/depth/scale = 5.0/5.0/5.0 (BC center, Aug, CW)"
+    table: table4_matching
+    row: "BC center | MC x | rot 5.0 | depth 5.0 | scale 5.0"
+    overrides:
+      model: {pose_head: {box_conditioning: [center], class_wise: true}}
+      train: {augment: {enabled: true}}
+      matcher: {use_3d_costs: false}
+      loss: {rot: 5.0, depth: 5.0, scale: 5.0}
+      data: {loader: {box_source: direct}}
+  t4_r50_mc_on_rot5_depth5_scale5:
+    description: "Table 4 row 2: 3D matching cost on, loss weights rot/depth/scale = 5.0/5.0/5.0 (BC center, Aug, CW)"
+    table: table4_matching
+    row: "BC center | MC v | rot 5.0 | depth 5.0 | scale 5.0"
+    overrides:
+      model: {pose_head: {box_conditioning: [center], class_wise: true}}
+      train: {augment: {enabled: true}}
+      matcher: {use_3d_costs: true}
+      loss: {rot: 5.0, depth: 5.0, scale: 5.0}
+      data: {loader: {box_source: direct}}
+  t4_r50_mc_off_rot5_depth50_scale50:
+    description: "Table 4 row 3: 3D matching cost off, loss weights rot/depth/scale = 5.0/50.0/50.0 (BC center, Aug, CW)"
+    table: table4_matching
+    row: "BC center | MC x | rot 5.0 | depth 50.0 | scale 50.0"
+    overrides:
+      model: {pose_head: {box_conditioning: [center], class_wise: true}}
+      train: {augment: {enabled: true}}
+      matcher: {use_3d_costs: false}
+      loss: {rot: 5.0, depth: 50.0, scale: 50.0}
+      data: {loader: {box_source: direct}}
+  t4_r50_mc_on_rot5_depth50_scale5:
+    description: "Table 4 row 4: 3D matching cost on, loss weights rot/depth/scale = 5.0/50.0/5.0 (BC center, Aug, CW)"
+    table: table4_matching
+    row: "BC center | MC v | rot 5.0 | depth 50.0 | scale 5.0"
+    overrides:
+      model: {pose_head: {box_conditioning: [center], class_wise: true}}
+      train: {augment: {enabled: true}}
+      matcher: {use_3d_costs: true}
+      loss: {rot: 5.0, depth: 50.0, scale: 5.0}
+      data: {loader: {box_source: direct}}
+  t4_r50_mc_on_rot5_depth50_scale50:
+    description: "Table 4 row 5: 3D matching cost on, loss weights rot/depth/scale = 5.0/50.0/50.0 (BC center, Aug, CW)"
+    table: table4_matching
+    row: "BC center | MC v | rot 5.0 | depth 50.0 | scale 50.0"
+    overrides:
+      model: {pose_head: {box_conditioning: [center], class_wise: true}}
+      train: {augment: {enabled: true}}
+      matcher: {use_3d_costs: true}
+      loss: {rot: 5.0, depth: 50.0, scale: 50.0}
+      data: {loader: {box_source: direct}}
+  t5_r50_bc_none:
+    description: "Table 5 row 1: box conditioning of no branch (Aug, CW, 3D matching, 5/50/50)"
+    table: table5_box_conditioning
+    row: "Center/Rotation/Size/Z: center x | rot x | size x | z x"
+    overrides:
+      model: {pose_head: {box_conditioning: [], class_wise: true}}
+      train: {augment: {enabled: true}}
+      matcher: {use_3d_costs: true}
+      loss: {rot: 5.0, depth: 50.0, scale: 50.0}
+      data: {loader: {box_source: direct}}
+  t5_r50_bc_center:
+    description: "Table 5 row 2: box conditioning of center (Aug, CW, 3D matching, 5/50/50)"
+    table: table5_box_conditioning
+    row: "Center/Rotation/Size/Z: center v | rot x | size x | z x"
+    overrides:
+      model: {pose_head: {box_conditioning: [center], class_wise: true}}
+      train: {augment: {enabled: true}}
+      matcher: {use_3d_costs: true}
+      loss: {rot: 5.0, depth: 50.0, scale: 50.0}
+      data: {loader: {box_source: direct}}
+  t5_r50_bc_center_rot:
+    description: "Table 5 row 3: box conditioning of center, rot (Aug, CW, 3D matching, 5/50/50)"
+    table: table5_box_conditioning
+    row: "Center/Rotation/Size/Z: center v | rot v | size x | z x"
+    overrides:
+      model: {pose_head: {box_conditioning: [center, rot], class_wise: true}}
+      train: {augment: {enabled: true}}
+      matcher: {use_3d_costs: true}
+      loss: {rot: 5.0, depth: 50.0, scale: 50.0}
+      data: {loader: {box_source: direct}}
+  t5_r50_bc_center_size:
+    description: "Table 5 row 4: box conditioning of center, size (Aug, CW, 3D matching, 5/50/50)"
+    table: table5_box_conditioning
+    row: "Center/Rotation/Size/Z: center v | rot x | size v | z x"
+    overrides:
+      model: {pose_head: {box_conditioning: [center, size], class_wise: true}}
+      train: {augment: {enabled: true}}
+      matcher: {use_3d_costs: true}
+      loss: {rot: 5.0, depth: 50.0, scale: 50.0}
+      data: {loader: {box_source: direct}}
+  t5_r50_bc_center_z:
+    description: "Table 5 row 5: box conditioning of center, z (Aug, CW, 3D matching, 5/50/50)"
+    table: table5_box_conditioning
+    row: "Center/Rotation/Size/Z: center v | rot x | size x | z v"
+    overrides:
+      model: {pose_head: {box_conditioning: [center, z], class_wise: true}}
+      train: {augment: {enabled: true}}
+      matcher: {use_3d_costs: true}
+      loss: {rot: 5.0, depth: 50.0, scale: 50.0}
+      data: {loader: {box_source: direct}}
+  t5_r50_bc_center_rot_z:
+    description: "Table 5 row 6: box conditioning of center, rot, z (Aug, CW, 3D matching, 5/50/50)"
+    table: table5_box_conditioning
+    row: "Center/Rotation/Size/Z: center v | rot v | size x | z v"
+    overrides:
+      model: {pose_head: {box_conditioning: [center, rot, z], class_wise: true}}
+      train: {augment: {enabled: true}}
+      matcher: {use_3d_costs: true}
+      loss: {rot: 5.0, depth: 50.0, scale: 50.0}
+      data: {loader: {box_source: direct}}
+  t5_r50_bc_center_size_z:
+    description: "Table 5 row 7: box conditioning of center, size, z (Aug, CW, 3D matching, 5/50/50)"
+    table: table5_box_conditioning
+    row: "Center/Rotation/Size/Z: center v | rot x | size v | z v"
+    overrides:
+      model: {pose_head: {box_conditioning: [center, size, z], class_wise: true}}
+      train: {augment: {enabled: true}}
+      matcher: {use_3d_costs: true}
+      loss: {rot: 5.0, depth: 50.0, scale: 50.0}
+      data: {loader: {box_source: direct}}
+  t5_r50_bc_all:
+    description: "Table 5 row 8: box conditioning of center, rot, size, z (Aug, CW, 3D matching, 5/50/50)"
+    table: table5_box_conditioning
+    row: "Center/Rotation/Size/Z: center v | rot v | size v | z v"
+    overrides:
+      model: {pose_head: {box_conditioning: [center, rot, size, z], class_wise: true}}
+      train: {augment: {enabled: true}}
+      matcher: {use_3d_costs: true}
+      loss: {rot: 5.0, depth: 50.0, scale: 50.0}
+      data: {loader: {box_source: direct}}
+  t6_r50_direct:
+    description: "Table 6: R50, direct 2D box supervision (BC center, Aug, CW, 3D matching, 5/50/50)"
+    table: table6_box_supervision
+    row: "R50 | BC center | Box v"
+    overrides:
+      model: {pose_head: {box_conditioning: [center], class_wise: true}}
+      train: {augment: {enabled: true}}
+      matcher: {use_3d_costs: true}
+      loss: {rot: 5.0, depth: 50.0, scale: 50.0}
+      data: {loader: {box_source: direct}}
+  t6_r50_projected:
+    description: "Table 6: R50, projected 3D cuboid box supervision (BC center, Aug, CW, 3D matching, 5/50/50)"
+    table: table6_box_supervision
+    row: "R50 | BC center | Box x"
+    overrides:
+      model: {pose_head: {box_conditioning: [center], class_wise: true}}
+      train: {augment: {enabled: true}}
+      matcher: {use_3d_costs: true}
+      loss: {rot: 5.0, depth: 50.0, scale: 50.0}
+      data: {loader: {box_source: projected}}
+  t6_swinl_direct:
+    description: "Table 6: Swin-L, direct 2D box supervision (BC center, Aug, CW, 3D matching, 5/50/50)"
+    table: table6_box_supervision
+    row: "Swin-L | BC center | Box v"
+    overrides:
+      model: {backbone: swinl, pose_head: {box_conditioning: [center], class_wise: true}}
+      train: {augment: {enabled: true}}
+      matcher: {use_3d_costs: true}
+      loss: {rot: 5.0, depth: 50.0, scale: 50.0}
+      data: {loader: {box_source: direct}}
+  t6_swinl_projected:
+    description: "Table 6: Swin-L, projected 3D cuboid box supervision (BC center, Aug, CW, 3D matching, 5/50/50)"
+    table: table6_box_supervision
+    row: "Swin-L | BC center | Box x"
+    overrides:
+      model: {backbone: swinl, pose_head: {box_conditioning: [center], class_wise: true}}
+      train: {augment: {enabled: true}}
+      matcher: {use_3d_costs: true}
+      loss: {rot: 5.0, depth: 50.0, scale: 50.0}
+      data: {loader: {box_source: projected}}
+  t7_real275_swinl_rft:
+    description: "Table 7 REAL275 row: YOPO Swin-L fine-tuned on REAL275 (= t3_swinl_final_rft; the table reads results/real275_swinl.json)"
+    row: "REAL275 | RGB | YOPO (Ours)"
+    stage: rft
+    same_as: t3_swinl_final_rft
+    overrides:
+      model: {backbone: swinl, pose_head: {box_conditioning: [center, z], class_wise: true}}
+      train: {augment: {enabled: true}}
+      matcher: {use_3d_costs: true}
+      loss: {rot: 5.0, depth: 50.0, scale: 50.0}
+      data: {loader: {box_source: direct}}
+  t7_housecat6d_swinl:
+    description: "Table 7 HouseCat6D row: final configuration, Swin-L (backbone assumed: the paper does not say), lr 2e-4, evaluated on HouseCat6D (housecat protocol; the table reads results/housecat6d_swinl.json)"
+    row: "HouseCat6D | RGB | YOPO (Ours)"
+    test_set: housecat6d
+    overrides:
+      model: {backbone: swinl, pose_head: {box_conditioning: [center, z], class_wise: true}}
+      train: {augment: {enabled: true}, lr: 2.0e-4}
+      matcher: {use_3d_costs: true}
+      loss: {rot: 5.0, depth: 50.0, scale: 50.0}
+      data: {loader: {box_source: direct}}
+  coco_dino:
+    description: "Plain COCO DINO-4scale (no pose head, 91 classes, 900 queries): the detector the paper initialises from"
+    overrides:
+      model: {num_classes: 91, num_queries: 900, pose_head: {enabled: false}}

@@ -66,6 +66,8 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--device", default="cpu")
     ap.add_argument("--variant", default=None, help="default: tiny on CPU, base (R50) on CUDA")
+    ap.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
+                    help="override a params value, e.g. --set model.dn.number=20 (repeatable)")
     ap.add_argument("--batch", type=int, default=4)
     ap.add_argument("--size", type=int, nargs=2, default=None, metavar=("W", "H"),
                     help="default: the variant's train.input_size, else 640 480")
@@ -84,7 +86,7 @@ def main(argv=None) -> int:
     torch.set_num_threads(a.threads)
     cuda = a.device.startswith("cuda")
     variant = a.variant if a.variant is not None else (None if cuda else "tiny")
-    params = load_params(variant=variant)
+    params = load_params(variant=variant, overrides=a.overrides)
     size = a.size or params["train"]["input_size"] or [640, 480]
     W, H = int(size[0]), int(size[1])
     dev = torch.device(a.device)

@@ -48,6 +48,8 @@ properties:
           min_depth_pixels: {$ref: "#/$defs/nonneg_int", default: 64}
           mug_convention: {enum: [spd, nocs], default: spd}
           broken_camera_val_mesh: {enum: [dmsr, spd], default: dmsr}
+          ransac_iterations: {$ref: "#/$defs/pos_int", default: 128}
+          ransac_inlier_fraction: {type: number, exclusiveMinimum: 0, maximum: 1, default: 0.1}
       synthetic:
         type: object
         additionalProperties: false
@@ -60,6 +62,26 @@ properties:
           min_objects: {$ref: "#/$defs/pos_int", default: 1}
           max_objects: {type: integer, minimum: 1, maximum: 12, default: 6}
           max_distractors: {$ref: "#/$defs/nonneg_int", default: 2}
+          frames_per_scene: {$ref: "#/$defs/pos_int", default: 10}
+          models_per_class: {$ref: "#/$defs/pos_int", default: 8}
+          camera_distance:
+            type: array
+            items: {type: number, minimum: 0.1, maximum: 20}
+            minItems: 2
+            maxItems: 2
+            default: [0.3, 1.5]
+          camera_elevation_deg:
+            type: array
+            items: {type: number, minimum: 5, maximum: 89}
+            minItems: 2
+            maxItems: 2
+            default: [20, 70]
+          azimuth_sweep_deg: {type: number, minimum: 0, maximum: 180, default: 35}
+          handle_hidden_prob: {type: number, minimum: 0, maximum: 1, default: 0.3}
+          handle_visible_min_fraction: {type: number, exclusiveMinimum: 0, maximum: 1, default: 0.1}
+          depth_noise_mm: {$ref: "#/$defs/nonneg_number", default: 0.0}
+          color_noise_max: {$ref: "#/$defs/nonneg_number", default: 3.0}
+          png_compression: {type: integer, minimum: 0, maximum: 9, default: 1}
       loader:
         type: object
         additionalProperties: false
@@ -86,6 +108,17 @@ properties:
       dec_n_points: {$ref: "#/$defs/pos_int", default: 4}
       num_queries: {$ref: "#/$defs/pos_int", default: 100}
       pe_temperature: {$ref: "#/$defs/pos_number", default: 20}
+      pe_offset: {type: number, default: 0.0}
+      attn_impl: {enum: [gather, grid_sample], default: gather}
+      init:
+        type: object
+        additionalProperties: false
+        default: {}
+        properties:
+          source:
+            enum: [auto, scratch, idea_r50_4scale, idea_r50_5scale, idea_swinl_4scale, idea_swinl_5scale,
+                   detrex_r50_4scale, detrex_r50_5scale, detrex_swinl_4scale, detrex_swinl_5scale]
+            default: auto
       dn:
         type: object
         additionalProperties: false
@@ -106,6 +139,14 @@ properties:
             default: [center, z]
           class_wise: {type: boolean, default: true}
           dn_pose_loss: {type: boolean, default: true}
+          detach_box: {type: boolean, default: true}
+          depth_prior: {$ref: "#/$defs/pos_number", default: 1.0}
+          size_prior:
+            type: array
+            items: {$ref: "#/$defs/pos_number"}
+            minItems: 3
+            maxItems: 3
+            default: [0.15, 0.15, 0.15]
 
   matcher:
     type: object
@@ -132,6 +173,7 @@ properties:
       scale: {$ref: "#/$defs/nonneg_number", default: 5.0}
       focal_alpha: {type: number, minimum: 0, maximum: 1, default: 0.25}
       focal_gamma: {$ref: "#/$defs/nonneg_number", default: 2.0}
+      interm_coef: {$ref: "#/$defs/nonneg_number", default: 1.0}
 
   train:
     type: object
@@ -155,8 +197,34 @@ properties:
           enabled: {type: boolean, default: true}
           hflip_prob: {type: number, minimum: 0, maximum: 1, default: 0.5}
           max_translate_px: {$ref: "#/$defs/nonneg_int", default: 32}
+          multiscale:
+            oneOf:
+              - {type: "null"}
+              - {type: array, items: {type: integer, minimum: 16}, minItems: 1}
+            default: null
+          max_size: {type: integer, minimum: 16, default: 1333}
+          exact_cut_boxes: {type: boolean, default: true}
+      amp_dtype: {enum: [bfloat16, float16], default: bfloat16}
+      lr_schedule: {enum: [step, cosine], default: step}
+      min_lr_ratio: {type: number, minimum: 0, maximum: 1, default: 0.0}
+      warmup_steps: {$ref: "#/$defs/nonneg_int", default: 0}
+      ema:
+        type: object
+        additionalProperties: false
+        properties:
+          enabled: {type: boolean, default: false}
+          decay: {type: number, exclusiveMinimum: 0, exclusiveMaximum: 1, default: 0.9997}
       checkpoint_every_steps: {$ref: "#/$defs/pos_int", default: 500}
       log_every_steps: {$ref: "#/$defs/pos_int", default: 20}
+      eval_every_epochs: {$ref: "#/$defs/nonneg_int", default: 1}
+      eval_every_steps: {$ref: "#/$defs/nonneg_int", default: 0}
+      eval_max_images:
+        oneOf: [{type: "null"}, {$ref: "#/$defs/pos_int"}]
+        default: null
+      max_minutes:
+        oneOf: [{type: "null"}, {$ref: "#/$defs/pos_number"}]
+        default: null
+      dvclive: {type: boolean, default: false}
 
   finetune:
     type: object
@@ -164,7 +232,9 @@ properties:
     properties:
       epochs: {$ref: "#/$defs/nonneg_int", default: 12}
       lr: {$ref: "#/$defs/pos_number", default: 1.0e-4}
+      lr_backbone: {$ref: "#/$defs/nonneg_number", default: 1.0e-5}
       lr_drop_epochs: {$ref: "#/$defs/epochs_list", default: [11]}
+      warmup_steps: {$ref: "#/$defs/nonneg_int", default: 0}
 
   distributed:
     type: object
@@ -172,6 +242,7 @@ properties:
     properties:
       gpus_per_node: {$ref: "#/$defs/pos_int", default: 4}
       nodes: {$ref: "#/$defs/pos_int", default: 1}
+      find_unused_parameters: {type: boolean, default: false}
 
   evaluation:
     type: object
@@ -180,6 +251,62 @@ properties:
       protocol: {enum: [nocs, strict, housecat], default: nocs}
       top_n: {$ref: "#/$defs/pos_int", default: 100}
       score_threshold: {type: number, minimum: 0, maximum: 1, default: 0.0}
+      convention: {enum: [auto, srt, metric], default: auto}
+      viz_examples: {$ref: "#/$defs/nonneg_int", default: 4}
+      viz_score_threshold: {type: number, minimum: 0, maximum: 1, default: 0.3}
+
+  workflow:
+    # Which index folders each training run uses and how each test set is evaluated
+    # (workflow/rules/common.smk). Index folders are results/index/<name>/ (workflow/rules/data.smk).
+    type: object
+    additionalProperties: false
+    properties:
+      suites:
+        type: object
+        propertyNames: {pattern: "^[a-z0-9]+$"}
+        additionalProperties:
+          type: object
+          additionalProperties: false
+          required: [joint, val]
+          properties:
+            joint: {type: array, items: {type: string}, minItems: 1}
+            finetune: {type: array, items: {type: string}, default: []}
+            val: {type: string}
+            variant: {type: ["string", "null"], default: null}
+      test_sets:
+        type: object
+        propertyNames: {enum: [camera25, real275, housecat6d, synthetic]}
+        additionalProperties:
+          type: object
+          additionalProperties: false
+          required: [index, suite, protocol, final]
+          properties:
+            index: {type: string}
+            suite: {type: string}
+            protocol: {enum: [nocs, strict, housecat]}
+            final: {enum: [joint, rft]}
+      backbones:
+        type: object
+        propertyNames: {enum: [r50, swinl, tiny]}
+        additionalProperties:
+          type: object
+          additionalProperties: false
+          required: [variant, gpu]
+          properties:
+            variant: {type: ["string", "null"]}
+            gpu: {type: boolean}
+            mem_mb: {$ref: "#/$defs/pos_int", default: 16000}
+            runtime_min: {$ref: "#/$defs/pos_int", default: 60}
+      ablation_test_set: {enum: [camera25, real275, housecat6d, synthetic], default: real275}
+      viz_images: {$ref: "#/$defs/nonneg_int", default: 4}
+      bench:
+        type: object
+        additionalProperties: false
+        properties:
+          images: {$ref: "#/$defs/pos_int", default: 100}
+          warmup: {$ref: "#/$defs/nonneg_int", default: 10}
+          input_size: {type: array, items: {type: integer, minimum: 16}, minItems: 2, maxItems: 2, default: [640, 480]}
+          batch_size: {$ref: "#/$defs/pos_int", default: 1}
 
   variants:
     type: object
@@ -192,4 +319,7 @@ properties:
         description: {type: string}
         table: {type: string}
         row: {type: string}
+        stage: {enum: [joint, rft], default: joint}
+        test_set: {type: string}
+        same_as: {type: string}
         overrides: {type: object}
