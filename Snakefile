@@ -27,3 +27,4 @@ rule all:
     default_target: True
     input:
         "results/synthetic_tiny.json",
+        "tables/synthetic.md",

@@ -23,8 +23,8 @@ data:
     seed: 0
     width: 640
     height: 480
-    real: {train: 48, test: 16}      # REAL-like flavour (REAL intrinsics, uint16 depth)
-    camera: {train: 48, test: 0}     # CAMERA-like flavour (CAMERA intrinsics, RG-encoded depth)
+    real: {train: 400, test: 48}     # REAL-like flavour (REAL intrinsics, uint16 depth)
+    camera: {train: 100, test: 0}    # CAMERA-like flavour (CAMERA intrinsics, RG-encoded depth)
     min_objects: 1                   # NOCS-category objects per scene (inclusive range)
     max_objects: 6
     max_distractors: 2               # class-0 clutter objects per scene (0..max)

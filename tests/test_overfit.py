@@ -5,7 +5,7 @@ End to end through the real pieces: the synthetic NOCS-format generator (rendere
 DN included), ``postprocess`` and the community ``nocs`` evaluator.  Success = total loss
 down by more than 90 % and IoU25 mAP >= 90 on the training images.
 
-Slow (minutes of CPU): deselected by default, run with ``pytest -m slow tests/test_overfit.py``.
+About a minute of CPU; part of the default suite (the issue asks for it in CI).
 """
 
 from __future__ import annotations
@@ -19,7 +19,6 @@ import torch
 from yopo.categories import NOCS
 from yopo.config import load_params
 
-pytestmark = pytest.mark.slow
 
 WIDTH, HEIGHT = 128, 96
 SCENES = (0, 2, 3, 4)  # 15 NOCS instances of all six classes at 128 x 96

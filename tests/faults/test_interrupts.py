@@ -527,10 +527,6 @@ def test_snakemake_chain_killed_and_rerun(tmp_path):
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(strict=True, raises=AssertionError,
-                   reason="yopo/predict.py Predictor.from_checkpoint reads extra['params'] but "
-                   "yopo/train/engine.py records extra['params_json'] (a JSON string): a model trained with "
-                   "--set/--variant is rebuilt from the default params.yaml and refused as not fitting")
 def test_predict_uses_the_params_recorded_by_training(tmp_path, pipeline):
     run = tmp_path / "run"
     yopo(["train", "--params", pipeline["params"], "--train-index", pipeline["idx_test"], "--out", run,

@@ -1,6 +1,7 @@
 """The embedded default end to end, shortened for CI (few images, one epoch per stage), on a fresh clone.
 
-    python -m pytest tests/workflow/test_chain.py -m slow -q
+    python -m pytest tests/workflow/test_chain.py -q            # the CI chain (default suite)
+    python -m pytest tests/workflow/test_chain.py -m slow -q    # + the lost-model resume case
 
 Same rules, same commands as `make demo`; only params.yaml of the clone is edited (helpers.CI_PARAMS).
 """
@@ -12,8 +13,6 @@ import json
 import pytest
 
 from helpers import CI_PARAMS, edit_params, fresh_clone, job_counts, snakemake
-
-pytestmark = pytest.mark.slow
 
 
 def _targets():
@@ -56,6 +55,7 @@ def test_a_second_invocation_has_nothing_to_do(chain):
     assert r.returncode == 0 and "Nothing to be done" in r.stdout, r.stdout[-2000:]
 
 
+@pytest.mark.slow
 def test_a_lost_final_model_is_rebuilt_by_resuming_its_checkpoint(chain):
     clone, _ = chain
     run = clone / "results/runs/synthetic/tiny/base/rft"

@@ -10,41 +10,7 @@
 #                                      keys loaded / reduced / re-initialised / new / ignored.
 #                                      The tiny (CPU) backbone starts from scratch (model.init.source).
 # Only argument choosing here: the work is done by `python -m yopo init`.
-import json as _json
-
-from yopo.model.checkpoints import SOURCES as _WEIGHT_SOURCES, default_source as _default_source  # noqa: E402
-
-_WEIGHT_FILES = {s.filename: name for name, s in _WEIGHT_SOURCES.items()}
-
-
-def init_variant(backbone):
-    return WF["backbones"][backbone]["variant"] or "base"
-
-
-def init_source(backbone):
-    """Declared source name (or 'scratch') of a backbone wildcard's init."""
-    v = init_variant(backbone)
-    m = apply_variant(config, None if v == "base" else v)["model"]
-    src = m["init"]["source"]
-    return _default_source(m["backbone"], m["num_feature_levels"]) if src == "auto" else src
-
-
-def init_weights(wildcards):
-    src = init_source(wildcards.backbone)
-    if src == "scratch":
-        return []
-    return [f"{config['paths']['resources']}/weights/{_WEIGHT_SOURCES[src].filename}"]
-
-
-def init_args(wildcards, input):
-    src = init_source(wildcards.backbone)
-    return "--from-scratch" if src == "scratch" else f"--source {src} --weights {input.weights[0]}"
-
-
-def init_model_config(wildcards):
-    v = init_variant(wildcards.backbone)
-    p = apply_variant(config, None if v == "base" else v)
-    return _json.dumps({"seed": p["seed"], "model": p["model"]}, sort_keys=True)
+# Input functions (init_weights, init_args, init_model_config) live in common.smk.
 
 
 wildcard_constraints:
