@@ -97,7 +97,7 @@ def test_paper_numbers_spot_checks():
     assert P.TABLE2["CAMERA25"]["YOPO Swin-L"]["10deg10cm"] == 38.7
     assert P.TABLE7["HouseCat6D"]["RGB | YOPO (Ours)"]["IoU25"] == 71.3
     assert P.INFERENCE_MS["Swin-L"]["total_ms"] == 124.5
-    assert len(build_tables({})) == 7
+    assert len(build_tables({})) == 8  # Tables 2-7, inference time, the synthetic default
 
 
 def test_evaluate_draws_examples_next_to_metrics(tmp_path):
