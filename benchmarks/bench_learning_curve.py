@@ -19,7 +19,6 @@ Exit code 0 when the 60-minute targets are met, 1 otherwise (the figures are pri
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 from pathlib import Path
 

@@ -102,7 +102,6 @@ def write_frame(root: Path, flavour: str, split: str, scene: str, frame: str, ob
     color = rng.integers(0, 255, (H, W, 3), dtype=np.uint8)
     cv2.imwrite(f"{base}_color.png", color)
     cv2.imwrite(f"{base}_mask.png", np.stack([mask, mask, mask], -1))
-    enc = np.round(coord * 255).clip(0, 255)
     bgr = np.stack([(1 - coord[..., 2]) * 255, coord[..., 1] * 255, coord[..., 0] * 255], -1)
     bgr = np.where((mask == 255)[..., None], 0, np.round(bgr)).astype(np.uint8)
     cv2.imwrite(f"{base}_coord.png", bgr)

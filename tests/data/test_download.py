@@ -7,7 +7,6 @@ import http.server
 import os
 import threading
 import zipfile
-from pathlib import Path
 
 import pytest
 

@@ -91,7 +91,6 @@ def test_rewrite_replaces_atomically(tmp_path):
 def test_load_speed_300k(tmp_path):
     """A 300K-image index loads in seconds (format check, not a timing test of the machine)."""
     n, m = 300_000, 900_000
-    b = IndexBuilder("camera25", "train", "nocs", str(tmp_path))
     # write the arrays directly (the builder's per-image Python path is exercised above)
     idx = tmp_path / "big"
     idx.mkdir()

@@ -16,7 +16,6 @@ import io
 import os
 import pickle
 import shutil
-import sys
 import zipfile
 from dataclasses import dataclass, field
 from pathlib import Path

@@ -8,7 +8,6 @@ names the file and the disallowed global, and the marker must not exist afterwar
 from __future__ import annotations
 
 import builtins
-import io
 import os
 import pickle
 import subprocess
@@ -20,7 +19,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from yopo.io import DataError, UnsafeFileError, YopoError, pickle_globals, safe_load_pickle, safe_torch_load
+from yopo.io import UnsafeFileError, YopoError, pickle_globals, safe_load_pickle, safe_torch_load
 
 
 class _Reduce:

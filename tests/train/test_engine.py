@@ -4,7 +4,6 @@ logging files, time budget, evaluation hook, and the params -> settings mapping.
 from __future__ import annotations
 
 import io
-import math
 import time
 
 import pytest

@@ -17,7 +17,7 @@ from yopo.io import safe_torch_load
 from yopo.train import checkpoint as ckpt_mod
 from yopo.train.checkpoint import CheckpointError, last_checkpoint, load_checkpoint
 
-from .toy import flat_params, make_trainer, toy_settings
+from .toy import make_trainer, toy_settings
 
 TOY = Path(__file__).with_name("toy.py")
 ENV = {**os.environ, "OMP_NUM_THREADS": "1", "PYTHONPATH": str(TOY.parents[2])}
