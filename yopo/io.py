@@ -154,6 +154,13 @@ def _disk_full(path: Path, exc: OSError) -> DiskFullError:
 # --------------------------------------------------------------------------- atomic writes
 
 
+def _raise_if_disk_full(path: Path, exc: BaseException) -> None:
+    """Re-raise ``exc`` as :class:`DiskFullError` naming ``path`` when a full disk caused it."""
+    full = _disk_full_cause(exc)
+    if full is not None:
+        raise _disk_full(path, full) from exc
+
+
 @contextlib.contextmanager
 def atomic_write(path: str | os.PathLike, mode: str = "wb", *, fsync: bool = True) -> Iterator[IO[Any]]:
     """Open a temporary file next to ``path``; on success fsync and rename it into place.
@@ -195,9 +202,7 @@ def atomic_write(path: str | os.PathLike, mode: str = "wb", *, fsync: bool = Tru
     except BaseException as exc:
         with contextlib.suppress(FileNotFoundError):
             os.unlink(tmp)
-        full = _disk_full_cause(exc)
-        if full is not None:
-            raise _disk_full(path, full) from exc
+        _raise_if_disk_full(path, exc)
         raise
 
 
@@ -229,9 +234,7 @@ def atomic_path(path: str | os.PathLike) -> Iterator[Path]:
     except BaseException as exc:
         with contextlib.suppress(FileNotFoundError, IsADirectoryError):
             os.unlink(tmp)
-        full = _disk_full_cause(exc)
-        if full is not None:
-            raise _disk_full(path, full) from exc
+        _raise_if_disk_full(path, exc)
         raise
 
 
@@ -260,9 +263,7 @@ def atomic_directory(path: str | os.PathLike) -> Iterator[Path]:
             _remove_tree(old)
     except BaseException as exc:
         _remove_tree(tmp)
-        full = _disk_full_cause(exc)
-        if full is not None:
-            raise _disk_full(path, full) from exc
+        _raise_if_disk_full(path, exc)
         raise
 
 
