@@ -23,13 +23,14 @@ data:
     seed: 0
     width: 640
     height: 480
-    real: {train: 400, test: 48}     # REAL-like flavour (REAL intrinsics, uint16 depth)
-    camera: {train: 100, test: 0}    # CAMERA-like flavour (CAMERA intrinsics, RG-encoded depth)
+    real: {train: 600, test: 96}     # REAL-like flavour (REAL intrinsics, uint16 depth)
+    camera: {train: 200, test: 0}    # CAMERA-like flavour (CAMERA intrinsics, RG-encoded depth)
     min_objects: 1                   # NOCS-category objects per scene (inclusive range)
     max_objects: 6
     max_distractors: 2               # class-0 clutter objects per scene (0..max)
-    frames_per_scene: 10             # REAL-like views per scene_k folder (CAMERA folders always hold 10)
-    models_per_class: 8              # procedural model pool per category and split
+    frames_per_scene: 2              # REAL-like views per scene_k folder (CAMERA folders always hold 10);
+                                     # few views, many scenes: a held-out score that measures generalisation
+    models_per_class: 16             # procedural model pool per category and split
     camera_distance: [0.3, 1.5]      # metres from the camera to the look-at point on the table
     camera_elevation_deg: [20, 70]   # viewing angle above the table plane
     azimuth_sweep_deg: 35            # camera azimuth spread around a scene's base azimuth
@@ -59,6 +60,10 @@ model:
   pe_temperature: 20          # image positional encoding temperature (IDEA DINO: 20)
   pe_offset: 0.0              # added to the PE's cumulative pixel counts (IDEA DINO: 0; detrex: -0.5 with temperature 10000)
   attn_impl: gather           # deformable-attention core: gather (fused, default) | grid_sample (reference formulation); numerically equal
+  resnet_tiny:                # size of the from-scratch BasicBlock ResNet (backbone resnet_tiny only)
+    layers: [1, 1, 1, 1]      # blocks per stage (strides 4, 8, 16, 32)
+    widths: [16, 32, 64, 128] # channels per stage (multiples of 8: GroupNorm, 8 groups)
+    stem_width: 16
   init:
     source: auto              # auto: official IDEA COCO-DINO of backbone/num_feature_levels (scratch for resnet_tiny) | scratch | a source of `python -m yopo init --list`
   dn:
@@ -129,6 +134,10 @@ train:
   eval_every_steps: 0         # ... and every N optimizer steps (learning curves); 0: off
   eval_max_images: null       # null: the whole held-out split
   max_minutes: null           # wall-clock training budget (the CPU demo); null: no limit
+  budget_schedule: false      # with max_minutes: the lr schedule runs at the faster of steps and budget, so a
+                              # budget-stopped run still gets its drops (then not bitwise reproducible: wall clock)
+  pose_loss_warmup_steps: 0   # pose loss weights ramp from 0 to 1 over these optimizer steps (0: off, paper);
+                              # lets a from-scratch detector find objects before the pose terms share its features
   dvclive: false              # also log with dvclive (Live(dvcyaml=False)) when it is installed
 
 finetune:                     # RFT: fine-tuning on REAL275 from the joint checkpoint
@@ -194,12 +203,16 @@ variants:
   tiny:
     description: CPU-sized YOPO for the embedded synthetic default (same architecture, small widths)
     overrides:
-      model: {backbone: resnet_tiny, hidden_dim: 128, nheads: 4, enc_layers: 2, dec_layers: 3, dim_feedforward: 512, num_queries: 50}
+      # small widths and depths; 2 sampling points per encoder head; the transformer reads strides
+      # 16-128 (backbone C4, C5 + two stride-2 levels): 4x fewer encoder tokens than C3-C5 at 320x240
+      model: {backbone: resnet_tiny, hidden_dim: 128, nheads: 4, enc_layers: 2, dec_layers: 3, dim_feedforward: 512,
+              num_queries: 50, enc_n_points: 2, return_interm_indices: [2, 3]}
       # schedule knobs for learning from scratch in a CPU budget: batch 2 (more updates per image seen),
-      # one lr for all parameters (the backbone is not pre-trained), short warm-up, drop near the end
+      # one lr for all parameters (the backbone is not pre-trained), short warm-up, the drop at 10/12 of the
+      # epochs or of the time budget (budget_schedule), pose losses ramped in over the first 1000 steps
       train: {input_size: [320, 240], batch_size_per_gpu: 2, global_batch_size: 2, lr: 2.0e-4, lr_backbone: 2.0e-4,
-              warmup_steps: 50, epochs: 40, lr_drop_epochs: [35], max_minutes: 18, checkpoint_every_steps: 100,
-              log_every_steps: 10, eval_every_epochs: 10}
+              warmup_steps: 50, epochs: 12, lr_drop_epochs: [10], max_minutes: 18, budget_schedule: true,
+              pose_loss_warmup_steps: 1000, checkpoint_every_steps: 100, log_every_steps: 10, eval_every_epochs: 10}
   swinl:
     description: Swin-L backbone (workflow backbone wildcard swinl; paper's YOPO Swin-L)
     overrides:
@@ -212,7 +225,8 @@ variants:
     description: "Schedule of the embedded default (workflow suite synthetic, applied after tiny): the whole chain in <= 20 min on 2 CPU cores"
     overrides:
       train: {max_minutes: 11}
-      finetune: {epochs: 2, lr_drop_epochs: [1]}
+      # RFT continues at the dropped lr on the REAL-like images only
+      finetune: {epochs: 1, lr: 2.0e-5, lr_backbone: 2.0e-5, lr_drop_epochs: []}
   # ------------------------------------------------------------------- paper ablations (Tables 3-7)
   # One variant per table row (model II, issue 6). Every variant sets all the row's switches explicitly:
   #   BC = model.pose_head.box_conditioning, Aug = train.augment.enabled, CW = model.pose_head.class_wise,

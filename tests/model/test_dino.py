@@ -191,6 +191,24 @@ def test_from_params_and_no_cuda_in_sources():
         assert ".cuda(" not in text and "'cuda'" not in text and '"cuda"' not in text, name
 
 
+def test_params_size_the_tiny_backbone_and_pick_its_levels():
+    small = {"backbone": "resnet_tiny", "hidden_dim": 32, "nheads": 4, "dim_feedforward": 32, "enc_layers": 1,
+             "dec_layers": 1, "num_queries": 10, "dn": {"enabled": False}}
+    wide = DINO.from_params({**small, "resnet_tiny": {"layers": [2, 1, 1, 1], "widths": [8, 16, 32, 48], "stem_width": 8},
+                             "return_interm_indices": [2, 3]}, num_classes=3)
+    body = wide.backbone[0].body
+    assert len(body.layer1) == 2 and body.layer4[0].conv1.out_channels == 48
+    # 4 levels from 2 backbone stages: stride 16 and 32, then two stride-2 convolutions (64, 128)
+    assert wide.backbone[0].strides == [16, 32] and len(wide.input_proj) == 4
+    assert wide.input_proj[2][0].stride == (2, 2) and wide.input_proj[3][0].in_channels == 32
+    out = wide.eval()(torch.rand(1, 3, 192, 256), torch.zeros(1, 192, 256, dtype=torch.bool))
+    assert out["pred_boxes"].shape == (1, 10, 4)
+    # without the section the shipped resnet_tiny sizes apply, and r50 ignores it
+    plain = DINO.from_params(small, num_classes=3).backbone[0].body
+    assert plain.layer4[0].conv1.out_channels == 128
+    assert "backbone_options" not in dino_kwargs_from_params({"backbone": "r50", "resnet_tiny": {"layers": [1, 1, 1, 1]}})
+
+
 def test_bad_inputs_are_named():
     model = DINO(**SMALL).eval()
     with pytest.raises(ValueError, match="masks"):

@@ -50,6 +50,42 @@ def test_step_schedule_drops_at_epoch_11_of_12():
     assert [two.factor(k) for k in (39, 40, 79, 80)] == [1.0, 0.5, 0.5, 0.25]
 
 
+def test_budget_progress_moves_the_schedule_forward_never_back():
+    s = LRSchedule("step", steps_per_epoch=10, total_steps=60, drop_epochs=[5], gamma=0.1)
+    # the drop sits at 5/6 of the run: step 50 by count, or 5/6 of the time budget, whichever comes first
+    assert s.factor(10, budget_progress=0.8) == 1.0
+    assert s.factor(10, budget_progress=5 / 6) == pytest.approx(0.1)
+    assert s.factor(50, budget_progress=0.1) == pytest.approx(0.1)
+    assert s.factor(49, budget_progress=None) == 1.0
+    c = LRSchedule("cosine", 10, 100)
+    assert c.factor(10, budget_progress=0.5) == pytest.approx(0.5)
+    assert c.factor(90, budget_progress=0.5) == pytest.approx(c.factor(90))
+    assert c.factor(0, budget_progress=2.0) == pytest.approx(0.0)
+
+
+def test_pose_loss_warmup_scales_only_the_pose_terms():
+    from yopo.train.engine import YopoStep
+
+    class Criterion(torch.nn.Module):
+        weight_dict = {"loss_ce": 1.0, "loss_bbox_0": 5.0, "loss_rot": 5.0, "loss_depth_dn_1": 50.0}
+
+        def forward(self, outputs, targets):
+            return {k: torch.tensor(1.0) for k in self.weight_dict}
+
+    step = YopoStep(Criterion(), "cpu")
+    target = {"K": torch.eye(3), "size_hw": torch.tensor([8, 8])}
+    batch = (torch.zeros(1, 3, 8, 8), torch.zeros(1, 8, 8, dtype=torch.bool), [target])
+    model = lambda *args: {}  # noqa: E731
+    assert float(step(model, batch)[0]) == pytest.approx(61.0)
+    step.pose_weight = 0.5
+    total, terms = step(model, batch)
+    assert float(total) == pytest.approx(6.0 + 0.5 * 55.0) and set(terms) == set(Criterion.weight_dict)
+    params = load_params()
+    params["train"]["pose_loss_warmup_steps"] = 40
+    assert settings_from_params(params).pose_loss_warmup_steps == 40
+    assert settings_from_params(params, finetune=True).pose_loss_warmup_steps == 0
+
+
 def test_warmup_and_cosine():
     w = LRSchedule("step", 10, 100, drop_epochs=[], warmup_steps=4)
     assert [w.factor(k) for k in range(5)] == [0.25, 0.5, 0.75, 1.0, 1.0]

@@ -245,10 +245,20 @@ def gpus(wildcards):
     return d["gpus_per_node"]
 
 
-def launcher(wildcards):
-    """torchrun (`python -m torch.distributed.run`) with one process per GPU, or plain `python`."""
+def processes(wildcards):
+    """Training processes of a job: one per GPU, or `cpu_processes` (DDP on Gloo) for a CPU backbone.
+
+    CPU DDP keeps the global batch; on 2 cores it measured no faster than one 2-thread process for
+    the tiny model (the default is 1), it pays off on machines with many cores per job."""
     n = gpus(wildcards)
-    if n == 0:
+    return n if n else WF["backbones"][wildcards.backbone].get("cpu_processes", 1)
+
+
+def launcher(wildcards):
+    """torchrun (`python -m torch.distributed.run`) with one process per GPU (or per
+    `cpu_processes`), or plain `python` for a single process."""
+    n = processes(wildcards)
+    if n == 1 and gpus(wildcards) == 0:
         return f"{PY} -m yopo"
     return f"{PY} -m torch.distributed.run --standalone --nproc_per_node {n} -m yopo"
 
@@ -260,7 +270,7 @@ def train_threads(wildcards):
 
 def omp_threads(wildcards, threads):
     """OpenMP threads of each torchrun process: the job's cores shared by its processes."""
-    return max(1, threads // max(1, gpus(wildcards)))
+    return max(1, threads // processes(wildcards))
 
 
 def one_gpu(wildcards):

@@ -110,6 +110,33 @@ properties:
       pe_temperature: {$ref: "#/$defs/pos_number", default: 20}
       pe_offset: {type: number, default: 0.0}
       attn_impl: {enum: [gather, grid_sample], default: gather}
+      return_interm_indices:
+        description: "backbone stages feeding the transformer (0 = stride 4 ... 3 = stride 32); the other levels are stride-2 convolutions on top; null: DINO's (4-scale [1, 2, 3], 5-scale [0, 1, 2, 3])"
+        oneOf:
+          - {type: "null"}
+          - {type: array, items: {type: integer, minimum: 0, maximum: 3}, minItems: 1, maxItems: 4, uniqueItems: true}
+        default: null
+      resnet_tiny:
+        description: "the from-scratch BasicBlock ResNet of backbone resnet_tiny (ignored by r50 / swinl)"
+        type: object
+        additionalProperties: false
+        default: {}
+        properties:
+          layers:
+            description: "BasicBlocks per stage (stride 4, 8, 16, 32)"
+            type: array
+            items: {$ref: "#/$defs/pos_int"}
+            minItems: 4
+            maxItems: 4
+            default: [1, 1, 1, 1]
+          widths:
+            description: "channels per stage; multiples of 8 (GroupNorm with 8 groups)"
+            type: array
+            items: {type: integer, minimum: 8, multipleOf: 8}
+            minItems: 4
+            maxItems: 4
+            default: [16, 32, 64, 128]
+          stem_width: {type: integer, minimum: 8, multipleOf: 8, default: 16}
       init:
         type: object
         additionalProperties: false
@@ -224,6 +251,8 @@ properties:
       max_minutes:
         oneOf: [{type: "null"}, {$ref: "#/$defs/pos_number"}]
         default: null
+      budget_schedule: {type: boolean, default: false}
+      pose_loss_warmup_steps: {$ref: "#/$defs/nonneg_int", default: 0}
       dvclive: {type: boolean, default: false}
 
   finetune:
@@ -295,6 +324,7 @@ properties:
           properties:
             variant: {type: ["string", "null"]}
             gpu: {type: boolean}
+            cpu_processes: {$ref: "#/$defs/pos_int", default: 1}
             mem_mb: {$ref: "#/$defs/pos_int", default: 16000}
             runtime_min: {$ref: "#/$defs/pos_int", default: 60}
       ablation_test_set: {enum: [camera25, real275, housecat6d, synthetic], default: real275}

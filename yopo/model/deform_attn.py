@@ -165,8 +165,51 @@ def ms_deform_attn_core_gather(
     table, starts, widths = _padded_value_table(value, shapes)
     padded = sum((h + 3) * (w + 3) for h, w in shapes)
     rows, weights = _corner_rows_and_weights(shapes, starts, widths, padded, sampling_locations, attention_weights)
-    out = F.embedding_bag(rows, table, per_sample_weights=weights.to(table.dtype), mode="sum")
+    weights = weights.to(table.dtype)
+    if table.device.type == "cpu" and torch.is_grad_enabled() and table.requires_grad:
+        out = _WeightedRowSum.apply(rows, table, weights)
+    else:
+        out = F.embedding_bag(rows, table, per_sample_weights=weights, mode="sum")
     return out.view(n, lq, m * d)
+
+
+class _WeightedRowSum(torch.autograd.Function):
+    """``embedding_bag(rows, table, per_sample_weights=weights, mode='sum')`` with a faster CPU
+    backward for the table.
+
+    PyTorch's CPU ``embedding_bag`` dense backward took about 40 % of a training step of the
+    tiny model (benchmarks/bench_train.py).  Here the table gradient is the same weighted sum
+    read the other way round: the flat rows are sorted once, every table row becomes a bag of
+    the (weighted) output gradients that sampled it, and one forward ``embedding_bag`` sums them
+    (about 3x faster at the encoder's shapes).  The weights' gradient comes from the stock
+    backward with the table detached, which skips the dense table gradient.
+    """
+
+    @staticmethod
+    def forward(ctx, rows: Tensor, table: Tensor, weights: Tensor) -> Tensor:  # type: ignore[override]
+        ctx.save_for_backward(rows, table, weights)
+        return F.embedding_bag(rows, table, per_sample_weights=weights, mode="sum")
+
+    @staticmethod
+    @torch.autograd.function.once_differentiable
+    def backward(ctx, grad_out: Tensor) -> tuple[None, Tensor | None, Tensor | None]:  # type: ignore[override]
+        rows, table, weights = ctx.saved_tensors
+        grad_out = grad_out.contiguous()
+        grad_table = grad_weights = None
+        if ctx.needs_input_grad[1]:
+            flat = rows.reshape(-1)
+            sorted_rows, order = flat.sort()
+            bag_of_sample = torch.div(order, rows.shape[1], rounding_mode="floor")
+            counts = torch.bincount(sorted_rows, minlength=table.shape[0])
+            starts = torch.zeros_like(counts)
+            torch.cumsum(counts[:-1], 0, out=starts[1:])
+            grad_table = F.embedding_bag(bag_of_sample, grad_out, starts, per_sample_weights=weights.reshape(-1)[order], mode="sum")
+        if ctx.needs_input_grad[2]:
+            with torch.enable_grad():
+                w = weights.detach().requires_grad_(True)
+                out = F.embedding_bag(rows, table.detach(), per_sample_weights=w, mode="sum")
+                (grad_weights,) = torch.autograd.grad(out, w, grad_out)
+        return None, grad_table, grad_weights
 
 
 _CORES = {"gather": ms_deform_attn_core_gather, "grid_sample": ms_deform_attn_core_grid_sample}

@@ -272,7 +272,8 @@ def dino_kwargs_from_params(model_params: Mapping[str, Any], num_classes: int | 
     Recognised keys: backbone, num_classes, num_queries, hidden_dim, nheads, enc_layers, dec_layers,
     dim_feedforward, dropout, activation, num_feature_levels, enc_n_points, dec_n_points,
     return_interm_indices, pe_temperature, pe_offset, gn_groups, attn_impl, backbone_options,
-    share_heads, and ``dn: {enabled, number, label_noise_ratio, box_noise_scale, labelbook_size}`` (flat ``dn_*`` keys
+    share_heads, ``resnet_tiny: {layers, widths, stem_width}`` (the from-scratch backbone's size, used
+    when ``backbone`` is resnet_tiny), and ``dn: {enabled, number, label_noise_ratio, box_noise_scale, labelbook_size}`` (flat ``dn_*`` keys
     are accepted too).  Other keys (e.g. ``pose_head``, ``init``) are ignored here.
     """
     kw: dict[str, Any] = {}
@@ -289,6 +290,11 @@ def dino_kwargs_from_params(model_params: Mapping[str, Any], num_classes: int | 
             kw[arg] = dn[key]
         if arg in model_params and model_params[arg] is not None:
             kw[arg] = model_params[arg]
+    tiny = model_params.get("resnet_tiny")
+    if kw.get("backbone") in ("resnet_tiny", "tiny") and isinstance(tiny, Mapping):
+        # params' size of the from-scratch ResNet (yopo.model.backbones.resnet.RESNET_CONFIGS keys)
+        opts = {k: (tuple(v) if isinstance(v, (list, tuple)) else v) for k, v in tiny.items() if v is not None}
+        kw["backbone_options"] = {**opts, **dict(kw.get("backbone_options") or {})}
     if isinstance(kw.get("backbone_options"), Mapping):
         kw["backbone_options"] = dict(kw["backbone_options"])
     if num_classes is not None:

@@ -108,6 +108,15 @@ def any_rank(flag: bool, device: torch.device | str = "cpu") -> bool:
     return bool(t.item() > 0)
 
 
+def max_over_ranks(value: float, device: torch.device | str = "cpu") -> float:
+    """The largest ``value`` over all ranks (the value itself without torch.distributed)."""
+    if not is_dist():
+        return float(value)
+    t = torch.tensor([float(value)], dtype=torch.float64, device=device)
+    dist.all_reduce(t, op=dist.ReduceOp.MAX)
+    return float(t.item())
+
+
 def barrier() -> None:
     if is_dist():
         dist.barrier()

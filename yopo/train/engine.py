@@ -36,7 +36,7 @@ from torch.utils.data import DataLoader, Dataset
 from ..io import ConfigError, YopoError, write_json_atomic
 from . import checkpoint as ckpt_mod
 from .checkpoint import CheckpointError, capture_rng_state, restore_rng_state, unwrap_model
-from .distributed import (DistInfo, ResumableDistributedSampler, SeededSampleDataset, all_reduce_sum, any_rank,
+from .distributed import (DistInfo, ResumableDistributedSampler, SeededSampleDataset, all_reduce_sum, any_rank, max_over_ranks,
                           barrier, is_dist)
 from .logging import TrainLogger
 
@@ -87,6 +87,8 @@ class TrainSettings:
     eval_every_epochs: int = 1              # 0: only after the last epoch
     eval_every_steps: int = 0               # also every N optimizer steps (0: off); for learning curves
     max_minutes: float | None = None        # training wall-clock budget (CPU demo; evaluation excluded); None: no limit
+    budget_schedule: bool = False           # the lr schedule also advances with the time budget (see LRSchedule.factor)
+    pose_loss_warmup_steps: int = 0         # pose loss weights ramp linearly from 0 to 1 over these steps (0: off)
     find_unused_parameters: bool = False
     dvclive: bool = False
 
@@ -111,7 +113,8 @@ def settings_from_params(params: Mapping[str, Any], finetune: bool = False) -> T
         ema_enabled=bool(ema.get("enabled", False)), ema_decay=float(ema.get("decay", 0.9997)),
         checkpoint_every_steps=tr["checkpoint_every_steps"], log_every_steps=tr["log_every_steps"],
         eval_every_epochs=tr.get("eval_every_epochs", 1), eval_every_steps=tr.get("eval_every_steps", 0),
-        max_minutes=tr.get("max_minutes"),
+        max_minutes=tr.get("max_minutes"), budget_schedule=bool(tr.get("budget_schedule", False)),
+        pose_loss_warmup_steps=int(tr.get("pose_loss_warmup_steps", 0)),
         find_unused_parameters=bool(params.get("distributed", {}).get("find_unused_parameters", False)),
         dvclive=bool(tr.get("dvclive", False)),
     )
@@ -122,6 +125,7 @@ def settings_from_params(params: Mapping[str, Any], finetune: bool = False) -> T
         s.lr_backbone = ft.get("lr_backbone", s.lr_backbone)
         s.lr_drop_epochs = tuple(ft["lr_drop_epochs"])
         s.warmup_steps = ft.get("warmup_steps", 0)
+        s.pose_loss_warmup_steps = 0  # RFT starts from a model that already has its pose heads
     return s
 
 
@@ -176,19 +180,26 @@ class LRSchedule:
         self.warmup_steps = int(warmup_steps)
         self.min_lr_ratio = float(min_lr_ratio)
 
-    def factor(self, step: int) -> float:
+    def factor(self, step: int, budget_progress: float | None = None) -> float:
+        """``budget_progress`` (fraction of a time budget spent, ``train.budget_schedule``): the
+        schedule runs at the faster of the step count and the budget, so that a run stopped by
+        its budget still reaches its drops (the drop epochs become fractions of the run)."""
+        progress = step / self.total_steps
+        if budget_progress is not None:
+            progress = max(progress, float(budget_progress))
         if self.kind == "step":
-            epoch = step // self.steps_per_epoch
-            f = self.gamma ** sum(1 for e in self.drop_epochs if epoch >= e)
+            # drops when epoch = step // steps_per_epoch reaches e, i.e. progress >= e / epochs
+            epochs = self.total_steps / self.steps_per_epoch
+            f = self.gamma ** sum(1 for e in self.drop_epochs if progress * epochs >= e - 1e-9)
         else:
-            progress = min(step / self.total_steps, 1.0)
+            progress = min(progress, 1.0)
             f = self.min_lr_ratio + (1 - self.min_lr_ratio) * 0.5 * (1 + math.cos(math.pi * progress))
         if self.warmup_steps > 0 and step < self.warmup_steps:
             f *= (step + 1) / self.warmup_steps
         return f
 
-    def apply(self, optimizer: torch.optim.Optimizer, step: int) -> None:
-        f = self.factor(step)
+    def apply(self, optimizer: torch.optim.Optimizer, step: int, budget_progress: float | None = None) -> None:
+        f = self.factor(step, budget_progress)
         for g in optimizer.param_groups:
             g["lr"] = g["initial_lr"] * f
 
@@ -282,6 +293,8 @@ class YopoStep:
     def __init__(self, criterion: nn.Module, device: torch.device | str) -> None:
         self.criterion = criterion
         self.device = torch.device(device)
+        # factor on every pose term's weight (train.pose_loss_warmup_steps; the Trainer sets it per step)
+        self.pose_weight = 1.0
 
     @staticmethod
     def log_filter(key: str) -> bool:
@@ -304,6 +317,10 @@ class YopoStep:
         with torch.autocast(self.device.type, enabled=False):
             loss_dict = self.criterion(_to_float32(outputs), targets)
         weight_dict = self.criterion.weight_dict
+        if self.pose_weight != 1.0:
+            from .losses import is_pose_term
+
+            weight_dict = {k: w * self.pose_weight if is_pose_term(k) else w for k, w in weight_dict.items()}
         total = total_loss(loss_dict, weight_dict)
         terms = {k: v for k, v in loss_dict.items() if weight_dict.get(k, 0) != 0}
         return total, terms
@@ -593,6 +610,9 @@ class Trainer:
 
     def _train_step(self, it: Iterable, epoch: int) -> tuple[dict[str, float], float | None]:
         self.model.train()
+        if self.s.pose_loss_warmup_steps > 0 and hasattr(self.step_fn, "pose_weight"):
+            # a pure function of the step, so a resumed run ramps exactly as an uninterrupted one
+            self.step_fn.pose_weight = min(1.0, (self.global_step + 1) / self.s.pose_loss_warmup_steps)
         sums: dict[str, float] = {}
         for micro in range(self.accum):
             batch = next(it)  # type: ignore[call-overload]
@@ -696,7 +716,11 @@ class Trainer:
                     if any_rank(over_budget, self.device):
                         stopped = True
                         break
-                    self.schedule.apply(self.optimizer, self.global_step)
+                    budget_progress = None
+                    if s.budget_schedule and s.max_minutes is not None:
+                        # every rank must use the same lr: the slowest clock decides
+                        budget_progress = max_over_ranks(elapsed() / (60.0 * s.max_minutes), self.device)
+                    self.schedule.apply(self.optimizer, self.global_step, budget_progress)
                     try:
                         losses, gn = self._train_step(it, epoch)
                     except RuntimeError as exc:  # torch.OutOfMemoryError is a RuntimeError

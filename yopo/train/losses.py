@@ -52,6 +52,7 @@ from .matcher import HungarianMatcher6D, build_matcher
 __all__ = [
     "DETECTION_TERMS",
     "POSE_TERMS",
+    "is_pose_term",
     "SetCriterion",
     "sigmoid_focal_loss",
     "total_loss",
@@ -233,6 +234,11 @@ class SetCriterion(nn.Module):
         for k in self.weight_dict:
             losses.setdefault(k, zero)
         return losses
+
+
+def is_pose_term(key: str) -> bool:
+    """True for a pose loss key of any stage (``loss_rot``, ``loss_rot_0``, ``loss_depth_dn_interm`` ...)."""
+    return any(key == n or key.startswith(n + "_") for n in POSE_TERMS)
 
 
 def total_loss(loss_dict: Mapping[str, Tensor], weight_dict: Mapping[str, float]) -> Tensor:
