@@ -6,7 +6,7 @@ import re
 
 import pytest
 
-from helpers import REPO, fresh_clone, job_counts, snakemake
+from helpers import REPO, edit_params, fresh_clone, job_counts, snakemake
 
 MY_RULE_FILES = ("common.smk", "train.smk", "evaluate.smk", "tables.smk", "bench.smk")
 
@@ -83,6 +83,24 @@ def test_housecat_has_no_rft_stage(clone):
 def test_config_overrides_are_refused_with_the_key(clone):
     r = snakemake(clone, "results/synthetic_tiny.json", "-n", "--config", "seed=7")
     assert r.returncode != 0 and "differs from params.yaml in seed" in r.stdout, r.stdout[-2000:]
+
+
+def test_cpu_processes_launch_torchrun_on_cpu(tmp_path):
+    clone = fresh_clone(tmp_path)
+    def train_command(out: str) -> tuple[int, str]:
+        line = next(x for x in out.splitlines() if "OMP_NUM_THREADS=" in x and " train " in x)
+        return int(re.search(r"OMP_NUM_THREADS=(\d+)", line).group(1)), line
+
+    r = snakemake(clone, "results/synthetic_tiny_joint.json", "-n", "-p", "--cores", "2")
+    assert r.returncode == 0, r.stdout[-3000:]
+    threads, line = train_command(r.stdout)
+    assert threads == 2 and "torch.distributed.run" not in line, line
+    edit_params(clone, {"workflow": {"backbones": {"tiny": {"cpu_processes": 2}}}})
+    r = snakemake(clone, "results/synthetic_tiny_joint.json", "-n", "-p", "--cores", "2")
+    assert r.returncode == 0, r.stdout[-3000:]
+    threads, line = train_command(r.stdout)
+    # two Gloo processes share the job's cores
+    assert threads == 1 and "--standalone --nproc_per_node 2 -m yopo train" in line, line
 
 
 @pytest.fixture(scope="module")
