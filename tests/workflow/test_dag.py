@@ -88,7 +88,7 @@ def test_config_overrides_are_refused_with_the_key(clone):
 def test_cpu_processes_launch_torchrun_on_cpu(tmp_path):
     clone = fresh_clone(tmp_path)
     def train_command(out: str) -> tuple[int, str]:
-        line = next(x for x in out.splitlines() if "OMP_NUM_THREADS=" in x and " train " in x)
+        line = next(x for x in out.splitlines() if "OMP_NUM_THREADS=" in x and " -m yopo train " in x)
         return int(re.search(r"OMP_NUM_THREADS=(\d+)", line).group(1)), line
 
     r = snakemake(clone, "results/synthetic_tiny_joint.json", "-n", "-p", "--cores", "2")
