@@ -56,6 +56,9 @@ def main(argv=None) -> int:
     ap.add_argument("--eval-max-images", type=int, default=None)
     ap.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE")
     ap.add_argument("--resume", action="store_true")
+    ap.add_argument("--keep-epochs", action="store_true",
+                    help="keep the variant's epochs and lr drops (with train.budget_schedule the drops then fall at "
+                         "the same fractions of the time budget); default: 1000 epochs without drops")
     a = ap.parse_args(argv)
     sys.path.insert(0, str(REPO))
     from yopo.config import load_params
@@ -63,9 +66,10 @@ def main(argv=None) -> int:
     from yopo.train.engine import run_training
     from yopo.train.logging import read_eval_table
 
-    overrides = [f"train.max_minutes={a.minutes}", f"train.eval_every_steps={a.eval_every_steps}",
-                 # enough epochs that the budget, not the epoch count, ends the run
-                 "train.epochs=1000", *a.overrides]
+    overrides = [f"train.max_minutes={a.minutes}", f"train.eval_every_steps={a.eval_every_steps}", *a.overrides]
+    if not a.keep_epochs:
+        # enough epochs that the budget, not the epoch count, ends the run (and no lr drop)
+        overrides = ["train.epochs=1000", "train.lr_drop_epochs=[]", *overrides]
     if a.eval_max_images:
         overrides.append(f"train.eval_max_images={a.eval_max_images}")
     params = load_params(a.params, variant=a.variant, overrides=overrides)
