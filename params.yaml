@@ -222,9 +222,10 @@ variants:
     overrides:
       train: {lr: 2.0e-4}
   synthetic_demo:
-    description: "Schedule of the embedded default (workflow suite synthetic, applied after tiny): the whole chain in <= 20 min on 2 CPU cores"
+    description: "Schedule of the embedded default (workflow suite synthetic, applied after tiny): joint 15 min + one RFT epoch, within the 20-minute training budget on 2 CPU cores"
     overrides:
-      train: {max_minutes: 11}
+      # joint stage 15 min (lr drop at 12.5 min); with RFT ~16.5 min of the 20-minute training budget
+      train: {max_minutes: 15}
       # RFT continues at the dropped lr on the REAL-like images only
       finetune: {epochs: 1, lr: 2.0e-5, lr_backbone: 2.0e-5, lr_drop_epochs: []}
   # ------------------------------------------------------------------- paper ablations (Tables 3-7)
