@@ -177,3 +177,29 @@ def test_a_missing_index_names_the_snakemake_target(checkpoint, tmp_path, capsys
                "--out", str(tmp_path / "p.npz")])
     err = capsys.readouterr().err
     assert rc == 2 and "snakemake" in err and "real275_test" in err
+
+
+def test_error_analysis_benchmark_reports_every_table_on_an_index(checkpoint, test_index, tmp_path, capsys):
+    """benchmarks/bench_error_analysis.py end to end: the figures add up to the index's GT and K."""
+    import importlib.util
+    from pathlib import Path
+
+    from yopo.data.index import load_index
+    from yopo.evaluation.diagnostics import ERROR_KINDS
+
+    script = Path(__file__).resolve().parents[2] / "benchmarks" / "bench_error_analysis.py"
+    spec = importlib.util.spec_from_file_location("bench_error_analysis", script)
+    bench = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(bench)
+    out = tmp_path / "errors.json"
+    assert bench.main(["--checkpoint", str(checkpoint), "--index", str(test_index), "--json", str(out)]) == 0
+    rep = json.loads(out.read_text())
+    index = load_index(test_index)
+    n_gt = sum(len(index[i].class_id) for i in range(len(index)))
+    assert rep["images"] == len(index) and rep["breakdown"]["n_gt"] == n_gt == rep["pose_errors"]["n_gt"]
+    assert rep["breakdown"]["n_pred"] == len(index) * load_params(variant="tiny")["evaluation"]["top_n"]
+    for row in rep["breakdown"]["top"]:
+        assert sum(row[k] for k in ERROR_KINDS) == row["k"] <= rep["breakdown"]["n_pred"]
+    assert len(rep["oracle"]) == len(bench.ORACLES) and "+gt z,uv,rot,size" in rep["oracle"]
+    printed = capsys.readouterr().out
+    assert "| model |" in printed and "| top K |" in printed and "false positives" in printed

@@ -101,11 +101,7 @@ def all_reduce_mean(value: torch.Tensor) -> torch.Tensor:
 
 def any_rank(flag: bool, device: torch.device | str = "cpu") -> bool:
     """True if ``flag`` is true on any rank (so that every rank takes the same branch)."""
-    if not is_dist():
-        return bool(flag)
-    t = torch.tensor([1.0 if flag else 0.0], device=device)
-    dist.all_reduce(t, op=dist.ReduceOp.MAX)
-    return bool(t.item() > 0)
+    return max_over_ranks(1.0 if flag else 0.0, device) > 0
 
 
 def max_over_ranks(value: float, device: torch.device | str = "cpu") -> float:

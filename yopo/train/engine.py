@@ -711,15 +711,16 @@ class Trainer:
                 epoch = self.epoch
                 it = iter(self._loader(epoch, self.step_in_epoch))
                 while self.step_in_epoch < self.steps_per_epoch:
-                    # the budget is checked before a step, so a resumed budget-stopped run stops at once
-                    over_budget = s.max_minutes is not None and elapsed() > 60.0 * s.max_minutes
-                    if any_rank(over_budget, self.device):
-                        stopped = True
-                        break
+                    # the budget is checked before a step, so a resumed budget-stopped run stops at once;
+                    # every rank takes the slowest clock (one all-reduce), so all stop together and
+                    # (budget_schedule) use the same lr
                     budget_progress = None
-                    if s.budget_schedule and s.max_minutes is not None:
-                        # every rank must use the same lr: the slowest clock decides
-                        budget_progress = max_over_ranks(elapsed() / (60.0 * s.max_minutes), self.device)
+                    if s.max_minutes is not None:
+                        spent = max_over_ranks(elapsed() / (60.0 * s.max_minutes), self.device)
+                        if spent > 1.0:
+                            stopped = True
+                            break
+                        budget_progress = spent if s.budget_schedule else None
                     self.schedule.apply(self.optimizer, self.global_step, budget_progress)
                     try:
                         losses, gn = self._train_step(it, epoch)

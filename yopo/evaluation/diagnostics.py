@@ -1,0 +1,215 @@
+"""Error analysis of a detector's predictions: what keeps its mAP low.
+
+Two questions a user asks when a model scores low, answered on evaluation records that carry
+2D boxes (``pred_boxes`` and ``gt_boxes``, xyxy pixels, as
+:func:`yopo.postprocess.to_prediction_records` writes them when the targets have boxes):
+
+* **Where are the false positives?** :func:`error_breakdown` walks each image's predictions
+  in descending score and labels every one by its best 2D overlap (a TIDE-like taxonomy):
+  ``tp`` (first prediction of the right class on a GT), ``dup`` (right class, on a GT that an
+  earlier prediction already took), ``wrong_class`` (on a GT of another class), ``loc``
+  (overlaps a GT, below the threshold) and ``background``. Counted among the top K predictions
+  pooled over all images (K = a multiple of the GT count), this shows which kind of error
+  outranks the true positives, and so costs AP.
+* **Which pose component costs the most?** :func:`substitute_ground_truth` replaces one or
+  more predicted components (depth ``z``, image centre ``uv``, rotation ``rot``, ``size``) of
+  every prediction that overlaps a GT by that GT's value; re-scoring the records with
+  :func:`yopo.evaluation.evaluate` then bounds what a perfect component would give.
+  :func:`pose_errors_of_detections` gives the raw errors (depth in metres, centre in pixels,
+  rotation in degrees with the NOCS symmetry rule, relative size error) of each GT's best
+  detection.
+
+Both are measurements, not metrics of the paper: they use 2D overlaps (so they separate
+detection from pose) and never change how :func:`~yopo.evaluation.evaluate` scores.
+"""
+
+from __future__ import annotations
+
+import copy
+from typing import Any, Iterable, Mapping, Sequence
+
+import numpy as np
+
+from ..categories import NOCS, CategorySet
+
+__all__ = ["ERROR_KINDS", "POSE_COMPONENTS", "box_iou_2d", "label_detections", "error_breakdown",
+           "substitute_ground_truth", "pose_errors_of_detections"]
+
+ERROR_KINDS = ("tp", "dup", "wrong_class", "loc", "background")
+POSE_COMPONENTS = ("z", "uv", "rot", "size")
+
+
+def box_iou_2d(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """(N, M) IoU of xyxy boxes ``a`` (N, 4) and ``b`` (M, 4)."""
+    a = np.asarray(a, dtype=np.float64).reshape(-1, 4)
+    b = np.asarray(b, dtype=np.float64).reshape(-1, 4)
+    lt = np.maximum(a[:, None, :2], b[None, :, :2])
+    rb = np.minimum(a[:, None, 2:], b[None, :, 2:])
+    inter = np.prod(np.clip(rb - lt, 0.0, None), axis=-1)
+    area = lambda z: np.clip(z[:, 2] - z[:, 0], 0.0, None) * np.clip(z[:, 3] - z[:, 1], 0.0, None)  # noqa: E731
+    union = area(a)[:, None] + area(b)[None, :] - inter
+    return np.divide(inter, union, out=np.zeros_like(inter), where=union > 0)
+
+
+def _boxes(rec: Mapping[str, Any], i: int | None = None) -> tuple[np.ndarray, np.ndarray]:
+    where = f"image {rec.get('image_id', i)!r}"
+    for key in ("pred_boxes", "gt_boxes"):
+        if rec.get(key) is None:
+            raise ValueError(f"error analysis needs 2D boxes: record of {where} has no {key!r} "
+                             "(records from yopo.postprocess.to_prediction_records with dataset targets have both)")
+    return np.asarray(rec["pred_boxes"], dtype=np.float64), np.asarray(rec["gt_boxes"], dtype=np.float64)
+
+
+def label_detections(rec: Mapping[str, Any], iou_threshold: float = 0.5,
+                     loc_threshold: float = 0.1) -> list[tuple[float, str]]:
+    """``(score, kind)`` of every prediction of one record, in descending score (see module doc).
+
+    A GT is taken by the first (highest-scored) prediction of its class with IoU >= ``iou_threshold``
+    (the best-overlapping free GT when several qualify); ``loc`` means max IoU with any GT in
+    [``loc_threshold``, ``iou_threshold``) and no better label.
+    """
+    pred_boxes, gt_boxes = _boxes(rec)
+    scores = np.asarray(rec["pred_scores"], dtype=np.float64).reshape(-1)
+    pcls = np.asarray(rec["pred_class_ids"]).reshape(-1)
+    gcls = np.asarray(rec["gt_class_ids"]).reshape(-1)
+    iou = box_iou_2d(pred_boxes, gt_boxes)
+    taken = np.zeros(len(gcls), dtype=bool)
+    out: list[tuple[float, str]] = []
+    for i in np.argsort(-scores, kind="stable"):
+        same = (gcls == pcls[i]) & (iou[i] >= iou_threshold)
+        free = same & ~taken
+        if free.any():
+            j = int(np.flatnonzero(free)[np.argmax(iou[i, free])])
+            taken[j] = True
+            kind = "tp"
+        elif same.any():
+            kind = "dup"
+        elif len(gcls) and iou[i].max() >= iou_threshold:
+            kind = "wrong_class"
+        elif len(gcls) and iou[i].max() >= loc_threshold:
+            kind = "loc"
+        else:
+            kind = "background"
+        out.append((float(scores[i]), kind))
+    return out
+
+
+def error_breakdown(records: Sequence[Mapping[str, Any]], iou_threshold: float = 0.5,
+                    loc_threshold: float = 0.1, top_factors: Iterable[float] = (0.5, 1.0, 2.0, 4.0)) -> dict[str, Any]:
+    """Counts of each error kind among the top ``f x n_gt`` predictions pooled over all images.
+
+    Returns ``{"n_gt", "n_pred", "iou_threshold", "recall" (fraction of GTs taken by some
+    prediction at any score), "top": [{"factor", "k", "min_score", <kind>: count, ...}, ...]}``.
+    """
+    labelled: list[tuple[float, str]] = []
+    n_gt = 0
+    for rec in records:
+        n_gt += len(np.asarray(rec["gt_class_ids"]).reshape(-1))
+        labelled += label_detections(rec, iou_threshold, loc_threshold)
+    labelled.sort(key=lambda sk: -sk[0])
+    kinds = [k for _, k in labelled]
+    top = []
+    for f in top_factors:
+        k = min(len(kinds), max(1, int(round(f * n_gt))))
+        head = kinds[:k]
+        row: dict[str, Any] = {"factor": float(f), "k": k, "min_score": labelled[k - 1][0] if k else None}
+        row.update({kind: head.count(kind) for kind in ERROR_KINDS})
+        top.append(row)
+    return {"n_gt": n_gt, "n_pred": len(kinds), "iou_threshold": iou_threshold,
+            "recall": kinds.count("tp") / n_gt if n_gt else float("nan"), "top": top}
+
+
+def _best_gt(rec: Mapping[str, Any], min_iou: float) -> np.ndarray:
+    """Index of the best-overlapping GT of each prediction (-1 below ``min_iou``)."""
+    pred_boxes, gt_boxes = _boxes(rec)
+    if len(gt_boxes) == 0 or len(pred_boxes) == 0:
+        return np.full(len(pred_boxes), -1)
+    iou = box_iou_2d(pred_boxes, gt_boxes)
+    j = iou.argmax(axis=1)
+    return np.where(iou[np.arange(len(j)), j] >= min_iou, j, -1)
+
+
+def substitute_ground_truth(records: Sequence[Mapping[str, Any]], components: Iterable[str],
+                            min_iou: float = 0.3) -> list[dict[str, Any]]:
+    """Copies of ``records`` whose predictions take the given components from their best-overlapping GT.
+
+    ``z``: the prediction's translation is rescaled along its ray to the GT depth (its image
+    centre kept); ``uv``: the translation moves onto the GT's ray at the predicted depth;
+    ``rot``: R = GT R; ``size``: size = GT size. Predictions overlapping no GT with 2D IoU >=
+    ``min_iou`` keep their values (they are false positives whatever their pose). The class and
+    score are never changed, so the detection ranking is the model's.
+    """
+    comps = list(components)
+    bad = [c for c in comps if c not in POSE_COMPONENTS]
+    if bad:
+        raise ValueError(f"unknown pose component(s) {bad}; valid: {', '.join(POSE_COMPONENTS)}")
+    out = []
+    for rec in records:
+        r = copy.deepcopy(dict(rec))
+        match = _best_gt(r, min_iou)
+        sel = np.flatnonzero(match >= 0)
+        if len(sel):
+            j = match[sel]
+            t = np.array(r["pred_t"], dtype=np.float64).reshape(-1, 3)
+            gt_t = np.asarray(r["gt_t"], dtype=np.float64).reshape(-1, 3)
+            if "z" in comps:
+                t[sel] *= (gt_t[j, 2] / t[sel, 2])[:, None]
+            if "uv" in comps:
+                t[sel] = gt_t[j] / gt_t[j, 2:3] * t[sel, 2:3]
+            r["pred_t"] = t
+            for comp, key in (("rot", "R"), ("size", "size")):
+                if comp in comps:
+                    v = np.array(r[f"pred_{key}"], dtype=np.float64)
+                    v[sel] = np.asarray(r[f"gt_{key}"], dtype=np.float64)[j]
+                    r[f"pred_{key}"] = v
+        out.append(r)
+    return out
+
+
+def pose_errors_of_detections(records: Sequence[Mapping[str, Any]], categories: CategorySet = NOCS,
+                              iou_threshold: float = 0.5, focal_px: float | None = None) -> dict[str, np.ndarray]:
+    """Errors of each GT's highest-scored detection of its class with 2D IoU >= ``iou_threshold``.
+
+    Returns arrays over the found GTs: ``class_id``, ``z`` (signed predicted - GT depth, m),
+    ``uv`` (image-plane centre error: normalised camera coordinates, times ``focal_px`` when
+    given), ``rot_deg`` (NOCS rule: the y-axis angle for symmetric instances), ``size_rel``
+    (mean |pred / GT - 1| over the three extents); and ``found`` / ``n_gt`` counts.
+    """
+    keys = ("class_id", "z", "uv", "rot_deg", "size_rel")
+    acc: dict[str, list[float]] = {k: [] for k in keys}
+    n_gt = 0
+    for rec in records:
+        pred_boxes, gt_boxes = _boxes(rec)
+        gcls = np.asarray(rec["gt_class_ids"]).reshape(-1)
+        n_gt += len(gcls)
+        if len(pred_boxes) == 0 or len(gcls) == 0:
+            continue
+        pcls = np.asarray(rec["pred_class_ids"]).reshape(-1)
+        scores = np.asarray(rec["pred_scores"], dtype=np.float64).reshape(-1)
+        iou = box_iou_2d(pred_boxes, gt_boxes)
+        handle = np.asarray(rec.get("gt_handle_visibility", np.ones(len(gcls)))).reshape(-1)
+        sym = categories.symmetric_mask(gcls, handle)
+        for j in range(len(gcls)):
+            ok = (pcls == gcls[j]) & (iou[:, j] >= iou_threshold)
+            if not ok.any():
+                continue
+            i = int(np.flatnonzero(ok)[np.argmax(scores[ok])])
+            pt, gt = np.asarray(rec["pred_t"][i], dtype=np.float64), np.asarray(rec["gt_t"][j], dtype=np.float64)
+            Rp, Rg = np.asarray(rec["pred_R"][i], dtype=np.float64), np.asarray(rec["gt_R"][j], dtype=np.float64)
+            if sym[j]:
+                yp, yg = Rp[:, 1], Rg[:, 1]
+                cos = yp @ yg / max(np.linalg.norm(yp) * np.linalg.norm(yg), 1e-12)
+            else:
+                cos = (np.trace(Rp @ Rg.T) - 1.0) / 2.0
+            size_p = np.asarray(rec["pred_size"][i], dtype=np.float64)
+            size_g = np.asarray(rec["gt_size"][j], dtype=np.float64)
+            acc["class_id"].append(float(gcls[j]))
+            acc["z"].append(float(pt[2] - gt[2]))
+            acc["uv"].append(float(np.linalg.norm(pt[:2] / pt[2] - gt[:2] / gt[2])) * (focal_px or 1.0))
+            acc["rot_deg"].append(float(np.degrees(np.arccos(np.clip(cos, -1.0, 1.0)))))
+            acc["size_rel"].append(float(np.mean(np.abs(size_p / size_g - 1.0))))
+    out = {k: np.asarray(v) for k, v in acc.items()}
+    out["class_id"] = out["class_id"].astype(np.int64)
+    out["found"] = np.asarray(len(acc["z"]))
+    out["n_gt"] = np.asarray(n_gt)
+    return out
