@@ -50,7 +50,7 @@ def analyse(records: list[dict], categories, protocol: str, focal_px: float | No
         m = evaluate(recs, protocol)["mean"]
         return {k: m.get(k) for k in SHOWN}
 
-    errs = pose_errors_of_detections(records, categories, iou_threshold, focal_px)
+    errs = pose_errors_of_detections(records, protocol, iou_threshold, focal_px)
     per_class = {}
     for c in sorted(set(errs["class_id"].tolist())):
         sel = errs["class_id"] == c

@@ -16,7 +16,7 @@ Two questions a user asks when a model scores low, answered on evaluation record
   every prediction that overlaps a GT by that GT's value; re-scoring the records with
   :func:`yopo.evaluation.evaluate` then bounds what a perfect component would give.
   :func:`pose_errors_of_detections` gives the raw errors (depth in metres, centre in pixels,
-  rotation in degrees with the NOCS symmetry rule, relative size error) of each GT's best
+  rotation in degrees by the protocol's symmetry rule, relative size error) of each GT's best
   detection.
 
 Both are measurements, not metrics of the paper: they use 2D overlaps (so they separate
@@ -29,8 +29,10 @@ import copy
 from typing import Any, Iterable, Mapping, Sequence
 
 import numpy as np
+import torch
 
-from ..categories import NOCS, CategorySet
+from ..geometry.boxes import box_iou
+from .nocs_metrics import Protocol, get_protocol, pose_errors
 
 __all__ = ["ERROR_KINDS", "POSE_COMPONENTS", "box_iou_2d", "label_detections", "error_breakdown",
            "substitute_ground_truth", "pose_errors_of_detections"]
@@ -40,19 +42,15 @@ POSE_COMPONENTS = ("z", "uv", "rot", "size")
 
 
 def box_iou_2d(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """(N, M) IoU of xyxy boxes ``a`` (N, 4) and ``b`` (M, 4)."""
-    a = np.asarray(a, dtype=np.float64).reshape(-1, 4)
-    b = np.asarray(b, dtype=np.float64).reshape(-1, 4)
-    lt = np.maximum(a[:, None, :2], b[None, :, :2])
-    rb = np.minimum(a[:, None, 2:], b[None, :, 2:])
-    inter = np.prod(np.clip(rb - lt, 0.0, None), axis=-1)
-    area = lambda z: np.clip(z[:, 2] - z[:, 0], 0.0, None) * np.clip(z[:, 3] - z[:, 1], 0.0, None)  # noqa: E731
-    union = area(a)[:, None] + area(b)[None, :] - inter
-    return np.divide(inter, union, out=np.zeros_like(inter), where=union > 0)
+    """(N, M) IoU of xyxy boxes ``a`` (N, 4) and ``b`` (M, 4); 0 where the union is empty."""
+    a = torch.as_tensor(np.asarray(a, dtype=np.float64).reshape(-1, 4))
+    b = torch.as_tensor(np.asarray(b, dtype=np.float64).reshape(-1, 4))
+    iou, union = box_iou(a, b)
+    return torch.where(union > 0, iou, torch.zeros_like(iou)).numpy()
 
 
-def _boxes(rec: Mapping[str, Any], i: int | None = None) -> tuple[np.ndarray, np.ndarray]:
-    where = f"image {rec.get('image_id', i)!r}"
+def _boxes(rec: Mapping[str, Any]) -> tuple[np.ndarray, np.ndarray]:
+    where = f"image {rec.get('image_id')!r}"
     for key in ("pred_boxes", "gt_boxes"):
         if rec.get(key) is None:
             raise ValueError(f"error analysis needs 2D boxes: record of {where} has no {key!r} "
@@ -166,17 +164,19 @@ def substitute_ground_truth(records: Sequence[Mapping[str, Any]], components: It
     return out
 
 
-def pose_errors_of_detections(records: Sequence[Mapping[str, Any]], categories: CategorySet = NOCS,
+def pose_errors_of_detections(records: Sequence[Mapping[str, Any]], protocol: str | Protocol = "nocs",
                               iou_threshold: float = 0.5, focal_px: float | None = None) -> dict[str, np.ndarray]:
     """Errors of each GT's highest-scored detection of its class with 2D IoU >= ``iou_threshold``.
 
     Returns arrays over the found GTs: ``class_id``, ``z`` (signed predicted - GT depth, m),
     ``uv`` (image-plane centre error: normalised camera coordinates, times ``focal_px`` when
-    given), ``rot_deg`` (NOCS rule: the y-axis angle for symmetric instances), ``size_rel``
-    (mean |pred / GT - 1| over the three extents); and ``found`` / ``n_gt`` counts.
+    given), ``rot_deg`` (the protocol's rotation error,
+    :func:`yopo.evaluation.nocs_metrics.pose_errors`: the y-axis angle for symmetric instances),
+    ``size_rel`` (mean |pred / GT - 1| over the three extents); and ``found`` / ``n_gt`` counts.
     """
-    keys = ("class_id", "z", "uv", "rot_deg", "size_rel")
-    acc: dict[str, list[float]] = {k: [] for k in keys}
+    proto = get_protocol(protocol)
+    keys = ("class_id", "symmetric", "pred_R", "pred_t", "pred_size", "gt_R", "gt_t", "gt_size")
+    acc: dict[str, list] = {k: [] for k in keys}  # one entry per found GT
     n_gt = 0
     for rec in records:
         pred_boxes, gt_boxes = _boxes(rec)
@@ -188,28 +188,24 @@ def pose_errors_of_detections(records: Sequence[Mapping[str, Any]], categories: 
         scores = np.asarray(rec["pred_scores"], dtype=np.float64).reshape(-1)
         iou = box_iou_2d(pred_boxes, gt_boxes)
         handle = np.asarray(rec.get("gt_handle_visibility", np.ones(len(gcls)))).reshape(-1)
-        sym = categories.symmetric_mask(gcls, handle)
+        sym = proto.categories.symmetric_mask(gcls, handle if proto.use_handle_visibility else None)
         for j in range(len(gcls)):
             ok = (pcls == gcls[j]) & (iou[:, j] >= iou_threshold)
             if not ok.any():
                 continue
             i = int(np.flatnonzero(ok)[np.argmax(scores[ok])])
-            pt, gt = np.asarray(rec["pred_t"][i], dtype=np.float64), np.asarray(rec["gt_t"][j], dtype=np.float64)
-            Rp, Rg = np.asarray(rec["pred_R"][i], dtype=np.float64), np.asarray(rec["gt_R"][j], dtype=np.float64)
-            if sym[j]:
-                yp, yg = Rp[:, 1], Rg[:, 1]
-                cos = yp @ yg / max(np.linalg.norm(yp) * np.linalg.norm(yg), 1e-12)
-            else:
-                cos = (np.trace(Rp @ Rg.T) - 1.0) / 2.0
-            size_p = np.asarray(rec["pred_size"][i], dtype=np.float64)
-            size_g = np.asarray(rec["gt_size"][j], dtype=np.float64)
-            acc["class_id"].append(float(gcls[j]))
-            acc["z"].append(float(pt[2] - gt[2]))
-            acc["uv"].append(float(np.linalg.norm(pt[:2] / pt[2] - gt[:2] / gt[2])) * (focal_px or 1.0))
-            acc["rot_deg"].append(float(np.degrees(np.arccos(np.clip(cos, -1.0, 1.0)))))
-            acc["size_rel"].append(float(np.mean(np.abs(size_p / size_g - 1.0))))
-    out = {k: np.asarray(v) for k, v in acc.items()}
-    out["class_id"] = out["class_id"].astype(np.int64)
-    out["found"] = np.asarray(len(acc["z"]))
-    out["n_gt"] = np.asarray(n_gt)
-    return out
+            acc["class_id"].append(int(gcls[j]))
+            acc["symmetric"].append(bool(sym[j]))
+            for key in ("R", "t", "size"):
+                acc[f"pred_{key}"].append(np.asarray(rec[f"pred_{key}"][i], dtype=np.float64))
+                acc[f"gt_{key}"].append(np.asarray(rec[f"gt_{key}"][j], dtype=np.float64))
+    R = {k: np.array(acc[k], dtype=np.float64).reshape(-1, 3, 3) for k in ("pred_R", "gt_R")}
+    v = {k: np.array(acc[k], dtype=np.float64).reshape(-1, 3) for k in ("pred_t", "gt_t", "pred_size", "gt_size")}
+    pt, gt = v["pred_t"], v["gt_t"]
+    rot, _ = pose_errors(R["pred_R"], pt, R["gt_R"], gt, np.array(acc["symmetric"], dtype=bool), proto)
+    return {
+        "class_id": np.array(acc["class_id"], dtype=np.int64), "z": pt[:, 2] - gt[:, 2],
+        "uv": np.linalg.norm(pt[:, :2] / pt[:, 2:3] - gt[:, :2] / gt[:, 2:3], axis=1) * (focal_px or 1.0),
+        "rot_deg": rot, "size_rel": np.mean(np.abs(v["pred_size"] / v["gt_size"] - 1.0), axis=1),
+        "found": np.asarray(len(acc["class_id"])), "n_gt": np.asarray(n_gt),
+    }
