@@ -100,7 +100,7 @@ stages:
 
   init:
     desc: "COCO-DINO initialisation of the R50 and Swin-L models (downloads / verifies the DINO checkpoints)"
-    cmd: snakemake results/init/r50_init.pth results/init/swinl_init.pth --profile workflow/profiles/local
+    cmd: snakemake results/init/r50_nocs_init.pth results/init/swinl_nocs_init.pth results/init/swinl_housecat_init.pth --profile workflow/profiles/local
     deps:
       - yopo/model
       - workflow/rules/init.smk
@@ -109,10 +109,12 @@ stages:
       - model
       - variants.swinl
     outs:
-      - results/init/r50_init.pth
-      - results/init/r50_init.json
-      - results/init/swinl_init.pth
-      - results/init/swinl_init.json
+      - results/init/r50_nocs_init.pth
+      - results/init/r50_nocs_init.json
+      - results/init/swinl_nocs_init.pth
+      - results/init/swinl_nocs_init.json
+      - results/init/swinl_housecat_init.pth
+      - results/init/swinl_housecat_init.json
 
   table2_comparison:
     desc: "Table 2: YOPO R50 / Swin-L on CAMERA25 and REAL275 (joint, + RFT = Swin-L*)"
@@ -125,8 +127,8 @@ stages:
       - results/index/camera25_test
       - results/index/real275_train
       - results/index/real275_test
-      - results/init/r50_init.pth
-      - results/init/swinl_init.pth
+      - results/init/r50_nocs_init.pth
+      - results/init/swinl_nocs_init.pth
     params:
       - seed
       - data.loader
@@ -179,8 +181,8 @@ stages:
       - results/index/camera25_train
       - results/index/real275_train
       - results/index/real275_test
-      - results/init/r50_init.pth
-      - results/init/swinl_init.pth
+      - results/init/r50_nocs_init.pth
+      - results/init/swinl_nocs_init.pth
     params:
       - seed
       - data.loader
@@ -280,7 +282,7 @@ stages:
       - results/index/camera25_train
       - results/index/real275_train
       - results/index/real275_test
-      - results/init/r50_init.pth
+      - results/init/r50_nocs_init.pth
       - results/runs/nocs/r50/t3_r50_bc_center_aug_cw/joint/model.pt
       - results/runs/nocs/r50/t3_r50_bc_center_aug_cw_ws/joint/model.pt
     params:
@@ -335,7 +337,7 @@ stages:
       - results/index/camera25_train
       - results/index/real275_train
       - results/index/real275_test
-      - results/init/r50_init.pth
+      - results/init/r50_nocs_init.pth
       - results/runs/nocs/r50/t3_r50_bc_center_aug_cw_ws/joint/model.pt
       - results/runs/nocs/r50/t3_r50_final/joint/model.pt
     params:
@@ -411,8 +413,8 @@ stages:
       - results/index/camera25_train
       - results/index/real275_train
       - results/index/real275_test
-      - results/init/r50_init.pth
-      - results/init/swinl_init.pth
+      - results/init/r50_nocs_init.pth
+      - results/init/swinl_nocs_init.pth
       - results/runs/nocs/r50/t3_r50_bc_center_aug_cw_ws/joint/model.pt
     params:
       - seed
@@ -467,7 +469,7 @@ stages:
       - results/index/camera25_train
       - results/index/real275_train
       - results/index/real275_test
-      - results/init/swinl_init.pth
+      - results/init/swinl_housecat_init.pth
       - results/runs/nocs/swinl/base/joint/model.pt
       - results/runs/nocs/swinl/base/rft/model.pt
       - results/real275_swinl.json

@@ -174,6 +174,7 @@ workflow:
       joint: [housecat6d_train]
       val: housecat6d_test
       variant: housecat6d
+      categories: housecat    # K = 10 (class heads of its init); the default is nocs (K = 6)
     synthetic:                # the embedded CPU default
       joint: [synthetic_camera_train, synthetic_real_train]
       finetune: [synthetic_real_train]

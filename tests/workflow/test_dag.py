@@ -28,10 +28,20 @@ def test_dry_run_prints_the_whole_chain_of_yopo_swinl_star(clone):
     # the joint stage trains on CAMERA25 + REAL275 from the Swin-L init, 4 GPUs via torchrun
     joint = re.search(r"rule train_joint:.*?(?=\n\n|\[)", r.stdout, re.S).group(0)
     assert "results/index/camera25_train" in joint and "results/index/real275_train" in joint
-    assert "results/init/swinl_init.pth" in joint and "gpu=4" in joint
+    assert "results/init/swinl_nocs_init.pth" in joint and "gpu=4" in joint
     rft = re.search(r"rule train_rft:.*?(?=\n\n|\[)", r.stdout, re.S).group(0)
     assert "results/runs/nocs/swinl/base/joint/model.pt" in rft
     assert "results/index/camera25_train" not in rft
+
+
+def test_housecat6d_trains_from_an_init_with_its_ten_classes(clone):
+    # the init's class heads have the K of the suite's category set: HouseCat6D (10) has its own file
+    r = snakemake(clone, "results/housecat6d_swinl.json", "-n", "-p")
+    assert r.returncode == 0, r.stdout[-3000:]
+    joint = re.search(r"rule train_joint:.*?(?=\n\n|\[)", r.stdout, re.S).group(0)
+    assert "results/index/housecat6d_train" in joint
+    assert "results/init/swinl_housecat_init.pth" in joint and "swinl_nocs_init" not in joint
+    assert re.search(r"yopo init .*--categories housecat .*--out results/init/swinl_housecat_init\.pth", r.stdout)
 
 
 @pytest.fixture(scope="module")

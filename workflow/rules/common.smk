@@ -2,7 +2,7 @@
 #
 # What the rules compute (all under results/; logs under logs/, benchmarks under benchmarks/):
 #   results/index/<name>/                                   annotation index folders (data.smk)
-#   results/init/<backbone>_init.pth                        COCO-DINO (or from-scratch) initialisation (init.smk)
+#   results/init/<backbone>_<categories>_init.pth           COCO-DINO (or from-scratch) initialisation (init.smk)
 #   results/runs/<suite>/<backbone>/<variant>/<stage>/      one training run: model.pt, checkpoints/, metrics/
 #   results/predictions/<suite>/<backbone>/<variant>/<stage>/<dataset>.npz   (+ results/viz/... PNGs)
 #   results/<dataset>_<backbone>[_<stage>].json, results/ablation/<table>/<variant>.json   metrics
@@ -20,6 +20,7 @@ import sys
 sys.path.insert(0, workflow.basedir)
 
 from yopo.config import apply_variant, variant_names  # noqa: E402
+from yopo.categories import CATEGORY_SETS  # noqa: E402
 from yopo.evaluation.tables import TABLE_TARGETS  # noqa: E402
 
 # The interpreter running Snakemake runs the jobs too, so `python -m yopo` needs no activated venv.
@@ -89,6 +90,7 @@ wildcard_constraints:
     variant=_alt(VARIANTS),
     stage=_alt(STAGES),
     table=_alt(TABLES),
+    categories=_alt(CATEGORY_SETS),
 
 
 # --------------------------------------------------------------------------- valid targets
@@ -354,6 +356,16 @@ def init_source(backbone):
     m = apply_variant(config, None if v == "base" else v)["model"]
     src = m["init"]["source"]
     return _default_source(m["backbone"], m["num_feature_levels"]) if src == "auto" else src
+
+
+def suite_categories(suite):
+    """Category set of a suite's datasets (params.yaml workflow.suites.<suite>.categories): gives K of its init."""
+    return suite_of(suite).get("categories", "nocs")
+
+
+def init_file(wildcards):
+    """The init checkpoint a joint run starts from: its backbone's, with the K of its suite's category set."""
+    return f"results/init/{wildcards.backbone}_{suite_categories(wildcards.suite)}_init.pth"
 
 
 def init_weights(wildcards):

@@ -4,8 +4,10 @@
 #                                      the official IDEA files have no direct URL: put them there by
 #                                      hand from the DINO README's Google Drive folder, the rule then
 #                                      only verifies them)
-#   results/init/<backbone>_init.pth   YOPO's init: every transferable weight of COCO DINO, class
-#                                      heads + label encoder re-initialised for K classes, tgt_embed
+#   results/init/<backbone>_<categories>_init.pth
+#                                      YOPO's init: every transferable weight of COCO DINO, class
+#                                      heads + label encoder re-initialised for the K classes of the
+#                                      category set (nocs: 6, housecat: 10; a suite's `categories`), tgt_embed
 #                                      reduced 900 -> num_queries (first rows); .json = the report of
 #                                      keys loaded / reduced / re-initialised / new / ignored.
 #                                      The tiny (CPU) backbone starts from scratch (model.init.source).
@@ -44,12 +46,12 @@ rule init_from_coco:
     input:
         weights=init_weights,
     output:
-        ckpt="results/init/{backbone}_init.pth",
-        report="results/init/{backbone}_init.json",
+        ckpt="results/init/{backbone}_{categories}_init.pth",
+        report="results/init/{backbone}_{categories}_init.json",
     log:
-        "logs/init/{backbone}.log",
+        "logs/init/{backbone}_{categories}.log",
     benchmark:
-        "benchmarks/init/{backbone}.tsv"
+        "benchmarks/init/{backbone}_{categories}.tsv"
     params:
         py=PY,
         variant=lambda wc: init_variant(wc.backbone),
@@ -62,4 +64,4 @@ rule init_from_coco:
         runtime=30,
     shell:
         "OMP_NUM_THREADS={threads} {params.py} -m yopo init --params params.yaml --variant {params.variant}"
-        " {params.args} --out {output.ckpt} 2>&1 | tee {log}"
+        " --categories {wildcards.categories} {params.args} --out {output.ckpt} 2>&1 | tee {log}"

@@ -16,7 +16,7 @@ rule train_joint:
     input:
         train=lambda wc: train_indices(wc, "joint"),
         val=lambda wc: index_dir(suite_of(wc.suite)["val"]),
-        init="results/init/{backbone}_init.pth",
+        init=init_file,
     output:
         "results/runs/{suite}/{backbone}/{variant}/joint/model.pt",
     log:

@@ -302,6 +302,7 @@ properties:
             finetune: {type: array, items: {type: string}, default: []}
             val: {type: string}
             variant: {type: ["string", "null"], default: null}
+            categories: {enum: [nocs, housecat], default: nocs}
       test_sets:
         type: object
         propertyNames: {enum: [camera25, real275, housecat6d, synthetic]}

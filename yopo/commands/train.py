@@ -5,7 +5,7 @@ Examples::
     # joint CAMERA25 + REAL275 training (paper: 12 epochs, global batch 16) on 4 GPUs
     torchrun --nproc_per_node=4 -m yopo train --params params.yaml \\
         --train-index results/index/camera25_train results/index/real275_train \\
-        --val-index results/index/real275_test --init results/init/r50_init.pth \\
+        --val-index results/index/real275_test --init results/init/r50_nocs_init.pth \\
         --out results/train/nocs_r50/joint --resume
 
     # RFT: 12 more epochs on REAL275 from the joint model (finetune.* replaces train.*)

@@ -445,7 +445,7 @@ def init_from_scratch(model: nn.Module, seed: int | None = None) -> InitReport:
 
 
 def report_path_for(checkpoint_path: str | os.PathLike) -> Path:
-    """``results/init/r50_init.pth`` -> ``results/init/r50_init.json``."""
+    """``results/init/r50_nocs_init.pth`` -> ``results/init/r50_nocs_init.json``."""
     return Path(checkpoint_path).with_suffix(".json")
 
 
