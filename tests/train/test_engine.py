@@ -255,6 +255,16 @@ def test_cli_trains_tiny_yopo_end_to_end(tmp_path, tiny_index, capsys):
     assert main(args) == 2
     assert "--resume" in capsys.readouterr().err
     assert main(args + ["--resume"]) == 0
+    # a resume with params that change the computation is refused, naming the key ...
+    changed = args + ["--resume", "--set", "loss.depth=5.0"]
+    assert main(changed) == 2
+    assert "loss.depth: 50.0 -> 5.0" in capsys.readouterr().err
+    # ... or, with --restart-if-changed (the Snakemake rules), the old run is set aside and a new one trained
+    assert main(changed + ["--restart-if-changed"]) == 0
+    assert "training from the start" in capsys.readouterr().out
+    old = list((run / "superseded").iterdir())
+    assert len(old) == 1 and (old[0] / "model.pt").is_file() and (old[0] / "checkpoints" / "last.pt").is_file()
+    assert (run / "model.pt").is_file() and len((run / "metrics" / "train.tsv").read_text().splitlines()) == 3
     # RFT from the joint model.pt with the finetune schedule
     ft = ["train", "--variant", "tiny", "--finetune", "--init", str(run / "model.pt"), "--train-index",
           str(tiny_index["train"]), "--out", str(tmp_path / "rft"), "--set", "finetune.epochs=1",

@@ -98,3 +98,33 @@ def test_killed_writer_leaves_previous_checkpoint_and_stale_temp_is_cleaned(tmp_
     again.s.epochs = 1
     again.load(last)
     assert not stale.exists() and again.global_step == 6
+
+
+def test_params_differences_names_changed_keys_and_ignores_free_ones():
+    saved = {"seed": 1, "loss": {"depth": 50.0, "rot": 5.0}, "train": {"lr": 1e-4, "log_every_steps": 20},
+             "finetune": {"lr": 1e-4}, "evaluation": {"top_n": 100}, "_variant": "tiny"}
+    now = {"seed": 1, "loss": {"depth": 5.0, "rot": 5.0}, "train": {"lr": 1e-4, "log_every_steps": 5},
+           "finetune": {"lr": 2e-5}, "evaluation": {"top_n": 10}, "_variant": "other", "matcher": {"cost_rot": 2.0}}
+    diff = ckpt_mod.params_differences(saved, now)
+    assert diff == [("finetune.lr", 1e-4, 2e-5), ("loss.depth", 50.0, 5.0), ("matcher.cost_rot", None, 2.0)]
+    # a joint stage does not read finetune.*
+    assert [k for k, _, _ in ckpt_mod.params_differences(saved, now, skip_sections=("finetune",))] == [
+        "loss.depth", "matcher.cost_rot"]
+    assert ckpt_mod.params_differences(saved, dict(saved, evaluation={"top_n": 1})) == []
+
+
+def test_resume_refuses_changed_params_and_names_them(tmp_path):
+    import json
+
+    params = {"seed": 7, "loss": {"depth": 50.0}, "train": {"log_every_steps": 1}}
+    tr = make_trainer(tmp_path, toy_settings(epochs=1))
+    tr.extra_state = {"params_json": json.dumps(params), "finetune": False}
+    tr.fit()
+    same_but_logging = make_trainer(tmp_path, toy_settings(epochs=1))
+    same_but_logging.extra_state = {"params_json": json.dumps(dict(params, train={"log_every_steps": 50})),
+                                    "finetune": False}
+    same_but_logging.load(last_checkpoint(tmp_path))  # logging cadence may change
+    other = make_trainer(tmp_path, toy_settings(epochs=1))
+    other.extra_state = {"params_json": json.dumps(dict(params, loss={"depth": 5.0})), "finetune": False}
+    with pytest.raises(CheckpointError, match=r"loss\.depth: 50\.0 -> 5\.0.*delete .*checkpoints"):
+        other.load(last_checkpoint(tmp_path))

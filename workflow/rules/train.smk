@@ -6,7 +6,9 @@
 # only model.pt (written last, atomically) is a declared output: the curves (metrics/train.tsv)
 # and checkpoints are not, so Snakemake never deletes them before a re-run. A killed run therefore leaves
 # its checkpoints in place and the same command (with --rerun-incomplete, set in both profiles)
-# picks up where it stopped. GPU backbones launch torchrun with distributed.gpus_per_node
+# picks up where it stopped. A params.yaml edit that changes what a run computes re-runs the job too;
+# `--restart-if-changed` then moves the old run to <run>/superseded/<time>/ and trains the edited
+# configuration from the start (resuming the old run's checkpoint would mix two configurations). GPU backbones launch torchrun with distributed.gpus_per_node
 # processes; CPU backbones (tiny) run one process.
 
 
@@ -38,7 +40,7 @@ rule train_joint:
     shell:
         "OMP_NUM_THREADS={params.omp} {params.launcher} train --params params.yaml --variant {params.variant}"
         " --train-index {input.train} --val-index {input.val} --init {input.init}"
-        " --out {params.run} --resume 2>&1 | tee -a {log}"
+        " --out {params.run} --resume --restart-if-changed 2>&1 | tee -a {log}"
 
 
 rule train_rft:
@@ -69,4 +71,4 @@ rule train_rft:
     shell:
         "OMP_NUM_THREADS={params.omp} {params.launcher} train --params params.yaml --variant {params.variant}"
         " --train-index {input.train} --val-index {input.val} --init {input.init} --finetune"
-        " --out {params.run} --resume 2>&1 | tee -a {log}"
+        " --out {params.run} --resume --restart-if-changed 2>&1 | tee -a {log}"

@@ -45,6 +45,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="initial weights: `yopo init` output, or the joint model.pt for --finetune")
     parser.add_argument("--resume", action="store_true",
                         help="continue from RUN_DIR/checkpoints/last.pt if present (else start fresh)")
+    parser.add_argument("--restart-if-changed", action="store_true",
+                        help="with --resume: if the checkpoint was written with other params, move the run to "
+                             "RUN_DIR/superseded/<time>/ and train from the start (else such a resume is refused)")
     parser.add_argument("--finetune", action="store_true", help="RFT: use the finetune.* schedule (needs --init)")
     parser.add_argument("--device", default="auto", help="auto (CUDA when available), cpu, cuda or cuda:N")
 
@@ -57,7 +60,8 @@ def run(args: argparse.Namespace) -> int:
     params = load_params(args.params, variant=args.variant, overrides=args.overrides)
     try:
         result = run_training(params, args.train_index, args.out, val_index=args.val_index, init=args.init,
-                              resume=args.resume, finetune=args.finetune, device=args.device)
+                              resume=args.resume, finetune=args.finetune, device=args.device,
+                              restart_if_changed=args.restart_if_changed)
     finally:
         cleanup_distributed()
     note = " (stopped by train.max_minutes)" if result.stopped_by_budget else ""

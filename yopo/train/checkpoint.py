@@ -127,6 +127,59 @@ def model_state_from_file(path: str | Path) -> dict[str, torch.Tensor]:
     raise DataError(f"{path}: no model state dict found (expected a 'model' entry or a bare state dict)")
 
 
+# Params that may differ between a run and its resumption: they change how often a run logs,
+# checkpoints and evaluates, where it runs (world size: the global batch is checked separately)
+# or how its data files are made (that reaches a run through its index), not what it computes.
+RESUME_FREE_PARAMS = (
+    "train.log_every_steps", "train.checkpoint_every_steps", "train.eval_every_epochs",
+    "train.eval_every_steps", "train.eval_max_images", "train.dvclive", "data.loader.num_workers",
+    "data.prepare", "data.synthetic", "distributed", "evaluation", "workflow", "paths", "variants",
+)
+
+
+def _flatten(tree: Any, prefix: str = "") -> dict[str, Any]:
+    if not isinstance(tree, Mapping):
+        return {prefix: tree}
+    out: dict[str, Any] = {}
+    for k, v in tree.items():
+        out.update(_flatten(v, f"{prefix}.{k}" if prefix else str(k)))
+    return out
+
+
+def params_differences(saved: Mapping[str, Any], now: Mapping[str, Any], free: tuple[str, ...] = RESUME_FREE_PARAMS,
+                       skip_sections: tuple[str, ...] = ()) -> list[tuple[str, Any, Any]]:
+    """The params that differ between a checkpoint's run and the current one, as (dotted key, saved, now).
+
+    Keys under a ``free`` prefix (:data:`RESUME_FREE_PARAMS`) or a ``skip_sections`` top-level section
+    (``finetune`` for a joint stage, which does not read it), and private keys (``_variant``), are ignored.
+    A key present on one side only counts as a difference (value ``None`` on the other).
+    """
+    def relevant(key: str) -> bool:
+        top = key.split(".", 1)[0]
+        if top.startswith("_") or top in skip_sections:
+            return False
+        return not any(key == f or key.startswith(f + ".") for f in free)
+
+    a = {k: v for k, v in _flatten(saved).items() if relevant(k)}
+    b = {k: v for k, v in _flatten(now).items() if relevant(k)}
+    return [(k, a.get(k), b.get(k)) for k in sorted(set(a) | set(b)) if a.get(k) != b.get(k)]
+
+
+def set_aside(run_dir: str | Path, stamp: str) -> Path:
+    """Move everything in ``run_dir`` (checkpoints, metrics, weights) to ``run_dir/superseded/<stamp>/``.
+
+    Used when a resumed run folder turns out to hold another configuration's run: it is kept, not
+    deleted, and the new run starts from an empty folder.
+    """
+    run_dir = Path(run_dir)
+    dest = run_dir / "superseded" / stamp
+    dest.mkdir(parents=True, exist_ok=False)
+    for entry in sorted(run_dir.iterdir()):
+        if entry.name != "superseded":
+            entry.rename(dest / entry.name)
+    return dest
+
+
 def unwrap_model(model: torch.nn.Module) -> torch.nn.Module:
     """The module inside a DistributedDataParallel / DataParallel wrapper."""
     return getattr(model, "module", model)
