@@ -126,5 +126,5 @@ def test_resume_refuses_changed_params_and_names_them(tmp_path):
     same_but_logging.load(last_checkpoint(tmp_path))  # logging cadence may change
     other = make_trainer(tmp_path, toy_settings(epochs=1))
     other.extra_state = {"params_json": json.dumps(dict(params, loss={"depth": 5.0})), "finetune": False}
-    with pytest.raises(CheckpointError, match=r"loss\.depth: 50\.0 -> 5\.0.*delete .*checkpoints"):
+    with pytest.raises(CheckpointError, match=r"loss\.depth: 50\.0 -> 5\.0.*--restart-if-changed"):
         other.load(last_checkpoint(tmp_path))
