@@ -68,7 +68,8 @@ model:
     source: auto              # auto: official IDEA COCO-DINO of backbone/num_feature_levels (scratch for resnet_tiny) | scratch | a source of `python -m yopo init --list`
   dn:
     enabled: true
-    number: 100
+    number: 100               # IDEA DINO's dn_number: 2 x number >= 100 gives 2 x number // (2 x most GT of an image)
+                              # groups (100: 16 groups at 6 objects); below that, 2 x number groups (30 -> 60 groups)
     label_noise_ratio: 0.5
     box_noise_scale: 1.0
   pose_head:
