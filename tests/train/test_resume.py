@@ -29,8 +29,9 @@ def _run(*args: str) -> subprocess.CompletedProcess:
 
 @pytest.mark.parametrize("workers", [0, pytest.param(2, marks=pytest.mark.slow)])
 def test_sigkill_at_random_step_then_resume_is_bitwise_equal(tmp_path, workers):
-    # 3 epochs x 6 optimizer steps x 2 micro-batches = 36 step_fn calls; checkpoints every 2 steps + epoch ends
-    kill_at = random.Random(os.getpid() + workers).randint(3, 34)
+    # 3 epochs x 6 optimizer steps x 2 micro-batches = 36 step_fn calls; checkpoints every 2 steps + epoch ends,
+    # so the first one is written after call 4: kill at call 5 or later (a kill before it leaves nothing to resume)
+    kill_at = random.Random(os.getpid() + workers).randint(5, 34)
     ref = _run(str(tmp_path / "ref"), "--workers", str(workers), "--out", str(tmp_path / "ref.pt"))
     assert ref.returncode == 0, ref.stderr
     killed = _run(str(tmp_path / "run"), "--workers", str(workers), "--kill-at", str(kill_at))
