@@ -98,3 +98,17 @@ def test_snakemake_validate_agrees():
 
     config = yaml.safe_load(DEFAULT_PARAMS.read_text())
     validate(config, str(Path(DEFAULT_PARAMS).parent / "workflow" / "schemas" / "params.schema.yaml"))
+
+
+@pytest.mark.parametrize("argv", [["--help"], ["validate", "--variant", "tiny"], ["synth", "--help"]])
+def test_cli_starts_without_importing_torch(argv):
+    # the help, validation and the generator's options need no torch (2 s of start-up per call)
+    import subprocess
+    import sys
+
+    code = ("import runpy, sys; sys.argv = ['yopo'] + sys.argv[1:]\n"
+            "try:\n    runpy.run_module('yopo', run_name='__main__')\nexcept SystemExit as e:\n    code = e.code\n"
+            "print('TORCH', 'torch' in sys.modules)")
+    r = subprocess.run([sys.executable, "-c", code, *argv], capture_output=True, text=True, timeout=60,
+                       cwd=Path(DEFAULT_PARAMS).parent)
+    assert "TORCH False" in r.stdout, r.stdout[-2000:] + r.stderr[-2000:]

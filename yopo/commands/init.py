@@ -4,8 +4,6 @@ from __future__ import annotations
 
 import argparse
 
-import torch
-
 from ..categories import HOUSECAT, NOCS
 from ..config import DEFAULT_PARAMS, load_params
 from ..io import YopoError
@@ -57,6 +55,8 @@ def run(args: argparse.Namespace) -> int:
         source = ck.default_source(model_p["backbone"], int(model_p["num_feature_levels"]))
     if source != "scratch":
         ck.require_weights(source, args.weights)  # fail before building a large model
+    import torch  # here, not at the top: `python -m yopo --help` starts without torch
+
     torch.manual_seed(int(params.get("seed", 0)))
     from ..model import build_model
 

@@ -73,7 +73,7 @@ import cv2
 import numpy as np
 
 from ..categories import CAMERA_INTRINSICS, NOCS, NOCS_SYNSETS, REAL_INTRINSICS, intrinsics_matrix
-from ..geometry.rotations import rot_x, rot_y, rot_z
+from ..geometry.axis_rotations import rot_x, rot_y, rot_z
 from ..io import ConfigError, atomic_write, clean_stale_temps, make_temp_dir, write_json_atomic, write_text_atomic
 
 FLAVOURS = ("real", "camera")

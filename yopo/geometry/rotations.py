@@ -11,6 +11,9 @@ from __future__ import annotations
 import numpy as np
 import torch
 
+# numpy-only, in their own module so that torch-free code (the synthetic generator, the CLI) can use them
+from .axis_rotations import rot_x, rot_y, rot_z
+
 _Y_AXIS = (0.0, 1.0, 0.0)
 
 
@@ -63,30 +66,6 @@ def symmetric_geodesic_angle(
     full = geodesic_angle(R1, R2, eps)
     sym = y_axis_angle(R1, R2, eps)
     return torch.where(symmetric.to(torch.bool), sym, full)
-
-
-def rot_y(angle: float | np.ndarray) -> np.ndarray:
-    """Rotation matrix (..., 3, 3) about the y axis by ``angle`` radians (numpy)."""
-    a = np.asarray(angle, dtype=np.float64)
-    c, s = np.cos(a), np.sin(a)
-    o, z = np.ones_like(a), np.zeros_like(a)
-    return np.stack([np.stack([c, z, s], -1), np.stack([z, o, z], -1), np.stack([-s, z, c], -1)], -2)
-
-
-def rot_x(angle: float | np.ndarray) -> np.ndarray:
-    """Rotation matrix about the x axis (numpy)."""
-    a = np.asarray(angle, dtype=np.float64)
-    c, s = np.cos(a), np.sin(a)
-    o, z = np.ones_like(a), np.zeros_like(a)
-    return np.stack([np.stack([o, z, z], -1), np.stack([z, c, -s], -1), np.stack([z, s, c], -1)], -2)
-
-
-def rot_z(angle: float | np.ndarray) -> np.ndarray:
-    """Rotation matrix about the z axis (numpy)."""
-    a = np.asarray(angle, dtype=np.float64)
-    c, s = np.cos(a), np.sin(a)
-    o, z = np.ones_like(a), np.zeros_like(a)
-    return np.stack([np.stack([c, -s, z], -1), np.stack([s, c, z], -1), np.stack([z, z, o], -1)], -2)
 
 
 def random_rotation(rng: np.random.Generator, n: int | None = None) -> np.ndarray:
