@@ -19,8 +19,8 @@ import sys
 
 sys.path.insert(0, workflow.basedir)
 
-from yopo.config import apply_variant, variant_names  # noqa: E402
 from yopo.categories import CATEGORY_SETS  # noqa: E402
+from yopo.config import apply_variant, variant_names  # noqa: E402
 from yopo.evaluation.tables import TABLE_TARGETS  # noqa: E402
 
 # The interpreter running Snakemake runs the jobs too, so `python -m yopo` needs no activated venv.

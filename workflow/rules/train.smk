@@ -8,8 +8,9 @@
 # its checkpoints in place and the same command (with --rerun-incomplete, set in both profiles)
 # picks up where it stopped. A params.yaml edit that changes what a run computes re-runs the job too;
 # `--restart-if-changed` then moves the old run to <run>/superseded/<time>/ and trains the edited
-# configuration from the start (resuming the old run's checkpoint would mix two configurations). GPU backbones launch torchrun with distributed.gpus_per_node
-# processes; CPU backbones (tiny) run one process.
+# configuration from the start (resuming the old run's checkpoint would mix two configurations).
+# GPU backbones launch torchrun with distributed.gpus_per_node processes; CPU backbones (tiny) run
+# one process.
 
 
 rule train_joint:

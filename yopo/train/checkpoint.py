@@ -15,6 +15,7 @@ leaves the previous checkpoint untouched and no partial file under the final nam
 from __future__ import annotations
 
 import errno
+import json
 import random
 from pathlib import Path
 from typing import Any, Mapping
@@ -163,6 +164,24 @@ def params_differences(saved: Mapping[str, Any], now: Mapping[str, Any], free: t
     a = {k: v for k, v in _flatten(saved).items() if relevant(k)}
     b = {k: v for k, v in _flatten(now).items() if relevant(k)}
     return [(k, a.get(k), b.get(k)) for k in sorted(set(a) | set(b)) if a.get(k) != b.get(k)]
+
+
+def resume_params_differences(saved_extra: Mapping[str, Any], now_extra: Mapping[str, Any]) -> list[tuple[str, Any, Any]]:
+    """:func:`params_differences` of two runs' ``extra`` states (their ``params_json``; ``finetune`` says
+    the stage, and a joint stage ignores ``finetune.*``).  Empty when either side records no params."""
+    saved_json, now_json = saved_extra.get("params_json"), now_extra.get("params_json")
+    if not saved_json or not now_json:
+        return []
+    skip = () if now_extra.get("finetune") else ("finetune",)
+    return params_differences(json.loads(saved_json), json.loads(now_json), skip_sections=skip)
+
+
+def params_changed_error(path: str | Path, diff: list[tuple[str, Any, Any]]) -> CheckpointError:
+    """The error of a resume refused for changed params, naming up to 8 of them with both values."""
+    shown = "; ".join(f"{k}: {a!r} -> {b!r}" for k, a, b in diff[:8]) + ("; ..." if len(diff) > 8 else "")
+    return CheckpointError(
+        f"{path}: the interrupted run had other params ({len(diff)} differ: {shown}); resume with its "
+        "params, or pass --restart-if-changed to set the old run aside and train from the start")
 
 
 def set_aside(run_dir: str | Path, stamp: str) -> Path:

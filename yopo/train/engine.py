@@ -536,24 +536,11 @@ class Trainer:
             ckpt_mod.save_checkpoint(self.checkpoint_path, state)
         barrier()
 
-    def _check_resume_params(self, path: str | Path, saved_extra: Mapping[str, Any]) -> None:
-        """Refuse to resume a run whose params (``extra_state['params_json']``) changed in a way that
-        changes what it computes (:func:`yopo.train.checkpoint.params_differences`)."""
-        saved_json, now_json = saved_extra.get("params_json"), self.extra_state.get("params_json")
-        if not saved_json or not now_json:
-            return
-        skip = () if self.extra_state.get("finetune") else ("finetune",)
-        diff = ckpt_mod.params_differences(json.loads(saved_json), json.loads(now_json), skip_sections=skip)
-        if diff:
-            shown = "; ".join(f"{k}: {a!r} -> {b!r}" for k, a, b in diff[:8]) + ("; ..." if len(diff) > 8 else "")
-            raise CheckpointError(
-                f"{path}: the interrupted run had other params ({len(diff)} differ: {shown}); resume with its "
-                "params, or pass --restart-if-changed to set the old run aside and train from the start")
-
-    def load(self, path: str | Path) -> None:
-        """Restore a checkpoint written by :meth:`save` (call before :meth:`fit`)."""
+    def load(self, path: str | Path, checkpoint: Mapping[str, Any] | None = None) -> None:
+        """Restore a checkpoint written by :meth:`save` (call before :meth:`fit`); ``checkpoint`` is
+        its content when the caller has already loaded it."""
         ckpt_mod.remove_stale_temporaries(Path(path).parent)
-        ck = ckpt_mod.load_checkpoint(path)
+        ck = checkpoint if checkpoint is not None else ckpt_mod.load_checkpoint(path)
         b = ck["batch"]
         if b["global"] != self.s.global_batch_size:
             raise CheckpointError(
@@ -565,7 +552,9 @@ class Trainer:
             if saved.get(key) != now:
                 raise CheckpointError(f"{path}: written with train.{key}={saved.get(key)!r}, now {now!r}; "
                                       "resume with the settings of the interrupted run (or start a new run folder)")
-        self._check_resume_params(path, ck.get("extra") or {})
+        diff = ckpt_mod.resume_params_differences(ck.get("extra") or {}, self.extra_state)
+        if diff:
+            raise ckpt_mod.params_changed_error(path, diff)
         unwrap_model(self.model).load_state_dict(ck["model"])
         self.optimizer.load_state_dict(ck["optimizer"])
         self.scaler.load_state_dict(ck["scaler"])
@@ -840,13 +829,13 @@ def run_training(params: Mapping[str, Any], train_index: Sequence[str], out: str
         out: the run folder.
         val_index: held-out index folder evaluated every ``train.eval_every_epochs`` epochs.
         init: initial weights (``yopo init`` output or, for RFT, the joint stage's ``model.pt``).
-        resume: continue from ``<out>/checkpoints/last.pt`` when it exists (else start fresh). A checkpoint
-            written with other params (:func:`yopo.train.checkpoint.params_differences`) is refused,
-            naming the keys, unless ``restart_if_changed``.
+        resume: continue from ``<out>/checkpoints/last.pt`` when it exists (else start fresh).
+            Without it an existing checkpoint is an error, so a run is never overwritten by accident.
+            A checkpoint written with other params (:func:`yopo.train.checkpoint.params_differences`)
+            is refused, naming the keys, unless ``restart_if_changed``.
         restart_if_changed: with ``resume``, move a checkpoint of other params (and the rest of the
             folder) to ``<out>/superseded/<UTC time>/`` and train from the start (the Snakemake rules
             pass it: a params.yaml edit re-runs the job, which must then train the edited configuration).
-            Without it an existing checkpoint is an error, so a run is never overwritten by accident.
         finetune: use ``finetune.*`` (epochs, lr, lr_drop_epochs) instead of ``train.*`` (RFT).
     """
     from ..categories import CATEGORY_SETS
@@ -865,10 +854,12 @@ def run_training(params: Mapping[str, Any], train_index: Sequence[str], out: str
         raise CheckpointError(f"{out}: holds a checkpoint ({last}); pass --resume to continue it, "
                               "or choose another --out")
     params_json = json.dumps({k: v for k, v in params.items() if not k.startswith("_")}, default=str)
+    last_ck = None
     if last is not None:
-        saved = (ckpt_mod.load_checkpoint(last).get("extra") or {}).get("params_json")
-        skip = () if finetune else ("finetune",)
-        diff = ckpt_mod.params_differences(json.loads(saved), json.loads(params_json), skip_sections=skip) if saved else []
+        # read once here (the params check must come before the init weights are loaded) and handed to load()
+        last_ck = ckpt_mod.load_checkpoint(last)
+        diff = ckpt_mod.resume_params_differences(last_ck.get("extra") or {},
+                                                  {"params_json": params_json, "finetune": finetune})
         if diff and restart_if_changed:
             barrier()  # every rank has read the checkpoint before it moves
             if dist_info.is_main:
@@ -878,12 +869,9 @@ def run_training(params: Mapping[str, Any], train_index: Sequence[str], out: str
                       f"{', ...' if len(diff) > 8 else ''}); moved it to {moved} and training from the start",
                       file=log_stream, flush=True)
             barrier()
-            last = None
+            last, last_ck = None, None
         elif diff:
-            shown = "; ".join(f"{k}: {a!r} -> {b!r}" for k, a, b in diff[:8]) + ("; ..." if len(diff) > 8 else "")
-            raise CheckpointError(
-                f"{last}: the interrupted run had other params ({len(diff)} differ: {shown}); resume with its "
-                "params, or pass --restart-if-changed to set the old run aside and train from the start")
+            raise ckpt_mod.params_changed_error(last, diff)
     if finetune and init is None and last is None:
         raise ConfigError("--finetune needs --init (the joint stage's model.pt)")
     train_set = build_dataset(list(train_index), dict(params), train=True)
@@ -908,7 +896,7 @@ def run_training(params: Mapping[str, Any], train_index: Sequence[str], out: str
     trainer = Trainer(model, YopoStep(criterion, dev), train_set, collate_fn, settings, out, dev, dist_info,
                       eval_fn=eval_fn, extra_state=extra, log_stream=log_stream)
     if last is not None:
-        trainer.load(last)
+        trainer.load(last, checkpoint=last_ck)
     if dist_info.is_main:
         n_params = sum(p.numel() for p in model.parameters())
         trainer_log = log_stream
