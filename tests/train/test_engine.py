@@ -11,7 +11,7 @@ import torch
 
 from yopo.config import load_params
 from yopo.io import ConfigError, safe_torch_load
-from yopo.train.engine import (LRSchedule, ModelEMA, build_param_groups, derive_accumulation,
+from yopo.train.engine import (LRSchedule, ModelEMA, build_adamw, build_param_groups, derive_accumulation,
                                settings_from_params)
 from yopo.train.logging import read_eval_table, read_summary
 
@@ -40,6 +40,29 @@ def test_param_groups_backbone_rule():
     assert sorted(every) == sorted(id(p) for p in m.parameters())  # each parameter exactly once
     m.head.weight.requires_grad_(False)
     assert sum(len(g["params"]) for g in build_param_groups(m, 1, 1, 0)) == len(list(m.parameters())) - 1
+
+
+def test_adamw_kernels_give_the_same_update():
+    """fused, foreach and for_loop AdamW (train.optimizer_impl) agree to float rounding, over the two
+    lr groups and several steps; auto picks the fused kernel on CPU; an unknown value names the key."""
+    results = {}
+    for impl in ("auto", "fused", "foreach", "for_loop"):
+        torch.manual_seed(0)
+        m = ToyModel()
+        opt = build_adamw(build_param_groups(m, 1e-2, 1e-3, 1e-4), 1e-2, 1e-4, impl)
+        assert bool(opt.defaults["fused"]) is (impl in ("auto", "fused"))
+        for step in range(5):
+            g = torch.Generator().manual_seed(step)
+            for p in m.parameters():
+                p.grad = torch.randn(p.shape, generator=g)
+            opt.step()
+        results[impl] = flat_params(m)
+    start = flat_params((torch.manual_seed(0), ToyModel())[1])
+    assert (results["for_loop"] - start).abs().max() > 1e-3  # the steps moved the weights
+    for impl in ("auto", "fused", "foreach"):
+        torch.testing.assert_close(results[impl], results["for_loop"], rtol=0, atol=1e-6)
+    with pytest.raises(ConfigError, match="train.optimizer_impl: 'adam'"):
+        build_adamw(build_param_groups(ToyModel(), 1, 1, 0), 1, 0, "adam")
 
 
 def test_step_schedule_drops_at_epoch_11_of_12():

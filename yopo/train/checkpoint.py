@@ -132,7 +132,7 @@ def model_state_from_file(path: str | Path) -> dict[str, torch.Tensor]:
 # checkpoints and evaluates, where it runs (world size: the global batch is checked separately)
 # or how its data files are made (that reaches a run through its index), not what it computes.
 RESUME_FREE_PARAMS = (
-    "train.log_every_steps", "train.checkpoint_every_steps", "train.eval_every_epochs",
+    "train.log_every_steps", "train.checkpoint_every_steps", "train.eval_every_epochs", "train.optimizer_impl",
     "train.eval_every_steps", "train.eval_max_images", "train.dvclive", "data.loader.num_workers",
     "data.prepare", "data.synthetic", "distributed", "evaluation", "workflow", "paths", "variants",
 )

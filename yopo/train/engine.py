@@ -41,7 +41,8 @@ from .distributed import (DistInfo, ResumableDistributedSampler, SeededSampleDat
 from .logging import TrainLogger
 
 __all__ = [
-    "TrainSettings", "derive_accumulation", "build_param_groups", "LRSchedule", "ModelEMA", "Trainer",
+    "TrainSettings", "derive_accumulation", "build_param_groups", "build_adamw", "OPTIMIZER_IMPLS", "LRSchedule",
+    "ModelEMA", "Trainer",
     "TrainResult", "NonFiniteLossError", "TrainingOOMError", "YopoStep", "settings_from_params",
 ]
 
@@ -69,6 +70,7 @@ class TrainSettings:
     lr_backbone: float = 1e-5
     weight_decay: float = 1e-4
     clip_max_norm: float = 0.1
+    optimizer_impl: str = "auto"            # AdamW kernel: auto | fused | foreach | for_loop (see build_adamw)
     lr_schedule: str = "step"               # step (DINO) | cosine
     lr_drop_epochs: Sequence[int] = (11,)
     lr_gamma: float = 0.1
@@ -104,7 +106,8 @@ def settings_from_params(params: Mapping[str, Any], finetune: bool = False) -> T
     ema = tr.get("ema", {}) or {}
     s = TrainSettings(
         epochs=tr["epochs"], lr=tr["lr"], lr_backbone=tr["lr_backbone"], weight_decay=tr["weight_decay"],
-        clip_max_norm=tr["clip_max_norm"], lr_schedule=tr.get("lr_schedule", "step"),
+        clip_max_norm=tr["clip_max_norm"], optimizer_impl=tr.get("optimizer_impl", "auto"),
+        lr_schedule=tr.get("lr_schedule", "step"),
         lr_drop_epochs=tuple(tr["lr_drop_epochs"]), lr_gamma=tr["lr_gamma"], warmup_steps=tr.get("warmup_steps", 0),
         min_lr_ratio=tr.get("min_lr_ratio", 0.0),
         global_batch_size=tr["global_batch_size"], batch_size_per_gpu=tr["batch_size_per_gpu"], amp=tr["amp"],
@@ -158,6 +161,34 @@ def build_param_groups(model: nn.Module, lr: float, lr_backbone: float, weight_d
         groups.append({"params": backbone, "lr": lr_backbone, "initial_lr": lr_backbone,
                        "weight_decay": weight_decay, "name": "backbone"})
     return groups
+
+
+OPTIMIZER_IMPLS = ("auto", "fused", "foreach", "for_loop")
+
+
+def build_adamw(groups: list[dict[str, Any]], lr: float, weight_decay: float, impl: str = "auto") -> torch.optim.AdamW:
+    """AdamW over ``groups`` with the kernel ``impl`` (``train.optimizer_impl``).
+
+    All kernels compute the same update and differ only in rounding. ``fused`` (one kernel for
+    every tensor) takes about 2.5 ms against 18 ms for PyTorch's CPU default (``for_loop``) on the
+    tiny model's 227 tensors, i.e. 6-8 % of its training step (benchmarks/bench_train.py).
+    ``auto`` takes ``fused`` where this torch build and the parameters' device and dtype allow
+    it (CPU and CUDA in torch >= 2.4) and PyTorch's own default otherwise.
+    """
+    if impl not in OPTIMIZER_IMPLS:
+        raise ConfigError(f"train.optimizer_impl: {impl!r} is not allowed; allowed values: {', '.join(OPTIMIZER_IMPLS)}")
+    kwargs: dict[str, Any] = {"lr": lr, "weight_decay": weight_decay}
+    if impl == "foreach":
+        return torch.optim.AdamW(groups, foreach=True, **kwargs)
+    if impl == "for_loop":
+        return torch.optim.AdamW(groups, foreach=False, **kwargs)
+    try:
+        return torch.optim.AdamW(groups, fused=True, **kwargs)
+    except (RuntimeError, ValueError) as err:  # torch refuses fused for this device or dtype
+        if impl == "fused":
+            raise ConfigError(f"train.optimizer_impl: fused AdamW is not available here ({err}); "
+                              "use auto, foreach or for_loop") from err
+        return torch.optim.AdamW(groups, **kwargs)
 
 
 class LRSchedule:
@@ -463,9 +494,8 @@ class Trainer:
             self.model: nn.Module = nn.parallel.DistributedDataParallel(model, **ddp_kwargs)
         else:
             self.model = model
-        self.optimizer = torch.optim.AdamW(build_param_groups(model, settings.lr, settings.lr_backbone,
-                                                              settings.weight_decay),
-                                           lr=settings.lr, weight_decay=settings.weight_decay)
+        self.optimizer = build_adamw(build_param_groups(model, settings.lr, settings.lr_backbone, settings.weight_decay),
+                                     settings.lr, settings.weight_decay, settings.optimizer_impl)
         self.scaler = torch.amp.GradScaler("cuda", enabled=self.use_amp and settings.amp_dtype == "float16")
         self.ema = ModelEMA(model, settings.ema_decay) if settings.ema_enabled else None
         self.dataset = SeededSampleDataset(train_set, settings.seed)
