@@ -171,7 +171,8 @@ def build_adamw(groups: list[dict[str, Any]], lr: float, weight_decay: float, im
 
     All kernels compute the same update and differ only in rounding. ``fused`` (one kernel for
     every tensor) takes about 2.5 ms against 18 ms for PyTorch's CPU default (``for_loop``) on the
-    tiny model's 227 tensors, i.e. 6-8 % of its training step (benchmarks/bench_train.py).
+    tiny model's 227 tensors: its training step at batch 2 drops from about 215 to 191-197 ms
+    (``benchmarks/bench_train.py --batch 2 --set train.optimizer_impl=...``).
     ``auto`` takes ``fused`` where this torch build and the parameters' device and dtype allow
     it (CPU and CUDA in torch >= 2.4) and PyTorch's own default otherwise.
     """
