@@ -111,7 +111,7 @@ train:
   weight_decay: 1.0e-4
   clip_max_norm: 0.1
   optimizer_impl: auto        # AdamW kernel: auto (fused where torch has it: CPU, CUDA) | fused | foreach | for_loop;
-                              # the same update with different rounding (fused: 7x faster step on CPU)
+                              # the same update with different rounding (fused on CPU: optimizer step 18 -> 2.5 ms, tiny step -10 %)
   lr_drop_epochs: [11]        # StepLR as DINO: x0.1 after epoch 11 of 12
   lr_gamma: 0.1
   global_batch_size: 16       # = batch_size_per_gpu x GPUs x accumulation steps
