@@ -160,6 +160,10 @@ evaluation:
   protocol: nocs              # nocs (object-deformnet compute_mAP, headline) | strict (LaPose/GIVEPose) | housecat
   top_n: 100                  # predictions kept per image (changes pose mAP under the community protocol)
   score_threshold: 0.0         # predictions scored below are dropped before evaluation
+  selection: pairs            # pairs: the top_n best (query, class) pairs (DINO PostProcess) | argmax: one per query
+  nms_iou: null               # null: no NMS (paper: end-to-end, no post-processing) | a 2D IoU in (0, 1): greedy NMS
+                              # (IDEA DINO nms_iou_threshold); removes the duplicates of an under-trained model
+  nms_class_wise: false       # with nms_iou: suppress only within a class (DINO's NMS is class-agnostic)
   convention: auto            # RTs of community result pickles: auto | srt ([sR|t] + normalised scales) | metric
   viz_examples: 4             # images drawn (pred red / GT green cuboids) next to every evaluation
   viz_score_threshold: 0.3    # predictions drawn from this score

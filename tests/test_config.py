@@ -51,6 +51,16 @@ def test_enum_lists_allowed_values(tmp_path):
         load_params(p)
 
 
+def test_nms_iou_must_be_an_iou_or_null(tmp_path):
+    p = _write(tmp_path, lambda d: d["evaluation"].__setitem__("nms_iou", 1.5))
+    with pytest.raises(ConfigError, match=r"evaluation\.nms_iou"):
+        load_params(p)
+    p = _write(tmp_path, lambda d: d["evaluation"].__setitem__("nms_iou", 0.5))
+    assert load_params(p)["evaluation"]["nms_iou"] == 0.5
+    p = _write(tmp_path, lambda d: d["evaluation"].pop("selection"))
+    assert load_params(p)["evaluation"]["selection"] == "pairs"
+
+
 def test_missing_key_gets_schema_default(tmp_path):
     p = _write(tmp_path, lambda d: d["loss"].pop("depth"))
     assert load_params(p)["loss"]["depth"] == 50.0

@@ -7,7 +7,7 @@ import pytest
 import torch
 
 from yopo.geometry.rotations import random_rotation
-from yopo.postprocess import postprocess, to_prediction_records
+from yopo.postprocess import PostprocessOptions, postprocess, to_prediction_records
 
 
 def _outputs(s=3):
@@ -50,6 +50,39 @@ def test_argmax_mode_and_class_agnostic():
     assert np.allclose(det["R"][0], out["pred_rot"][0, 2, 0].numpy())
     with pytest.raises(ValueError):
         postprocess(out, [[480, 640]], mode="nms")
+
+
+def test_nms_removes_duplicates_class_agnostic_or_within_a_class():
+    out = _outputs()  # every query has the same box: 12 (query, class) pairs on one object
+    det, = postprocess(out, [[480, 640]], top_n=100, nms_iou=0.5)
+    assert det["class_ids"].tolist() == [2] and len(det["R"]) == len(det["t"]) == len(det["size"]) == 1
+    assert np.allclose(det["R"][0], out["pred_rot"][0, 2, 1].numpy())  # the best pair's slice
+    det, = postprocess(out, [[480, 640]], top_n=100, nms_iou=0.5, nms_class_wise=True)
+    assert sorted(det["class_ids"].tolist()) == [1, 2, 3] and det["class_ids"][:2].tolist() == [2, 1]
+    assert np.all(np.diff(det["scores"]) <= 0)
+    # two queries far apart both survive; without NMS the default output is unchanged
+    out["pred_boxes"] = torch.tensor([[[0.2, 0.2, 0.1, 0.1], [0.8, 0.8, 0.1, 0.1], [0.2, 0.2, 0.1, 0.1],
+                                       [0.8, 0.8, 0.1, 0.1]]])
+    det, = postprocess(out, [[480, 640]], top_n=100, nms_iou=0.5, mode="argmax")
+    assert len(det["scores"]) == 2
+    assert len(postprocess(out, [[480, 640]], top_n=100, mode="argmax")[0]["scores"]) == 4
+    with pytest.raises(ValueError, match="nms_iou"):
+        postprocess(out, [[480, 640]], nms_iou=1.5)
+
+
+def test_options_from_the_evaluation_section():
+    opts = PostprocessOptions.from_params({"top_n": 50, "selection": "argmax", "nms_iou": 0.7})
+    assert opts.kwargs() == {"top_n": 50, "score_threshold": 0.0, "mode": "argmax", "nms_iou": 0.7,
+                             "nms_class_wise": False}
+    assert PostprocessOptions.from_params(None) == PostprocessOptions()
+    # overrides win unless None; 0 (or DINO's -1) turns a configured NMS off
+    assert PostprocessOptions.from_params({"nms_iou": 0.7}, top_n=5, mode=None).top_n == 5
+    assert PostprocessOptions.from_params({"nms_iou": 0.7}, nms_iou=0).nms_iou is None
+    assert PostprocessOptions.from_params({"nms_iou": 0.7}, nms_iou=-1).nms_iou is None
+    with pytest.raises(ValueError, match=r"evaluation\.selection 'nms'"):
+        PostprocessOptions.from_params({"selection": "nms"})
+    with pytest.raises(ValueError, match=r"evaluation\.nms_iou 1\.0"):
+        PostprocessOptions.from_params({"nms_iou": 1.0})
 
 
 def test_records_validate_in_evaluation_format():

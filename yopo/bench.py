@@ -209,7 +209,7 @@ def benchmark_model(
     :func:`time_breakdown`, with the paper's figures for the backbone when it has them.
     """
     from .model import build_model
-    from .postprocess import postprocess
+    from .postprocess import PostprocessOptions, postprocess
     from .predict import resolve_device
 
     if batch_size < 1 or images < batch_size:
@@ -219,7 +219,7 @@ def benchmark_model(
     model = build_model(params, num_classes=num_classes).to(dev).eval()
     width, height = int(input_size[0]), int(input_size[1])
     inp = _inputs(batch_size, width, height, dev)
-    top_n = int((params.get("evaluation") or {}).get("top_n", 100))
+    options = PostprocessOptions.from_params(params.get("evaluation"))
     use_amp = bool(amp and dev.type == "cuda")
 
     def forward() -> Any:
@@ -227,7 +227,7 @@ def benchmark_model(
             return model(inp["images"], inp["masks"], intrinsics=inp["intrinsics"], image_sizes=inp["image_sizes"])
 
     def post(out: Any) -> Any:
-        return postprocess(out, inp["image_sizes"], top_n=top_n)
+        return postprocess(out, inp["image_sizes"], **options.kwargs())
 
     iterations = images // batch_size
     timing = time_breakdown(model, forward, post, iterations, warmup, dev, batch_size, log)

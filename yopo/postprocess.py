@@ -7,11 +7,17 @@ Selection (``mode``):
   with several classes (each with that class's rotation/size slice when class-wise).
 * ``"argmax"``: one detection per query, with its best class; the ``top_n`` best queries.
 
-Then detections scored below ``score_threshold`` are dropped.  How many are kept matters:
+Then detections scored below ``score_threshold`` are dropped and, if ``nms_iou`` is set,
+non-maximum suppression removes boxes overlapping a higher-scored kept box by more than that 2D
+IoU (IDEA DINO's ``PostProcess(nms_iou_threshold)``: class-agnostic, off by default; with
+``nms_class_wise`` only boxes of the same class suppress each other). The paper evaluates
+without it (end-to-end set prediction); it is there for models whose one-to-one matching has
+not yet learnt to suppress duplicates, such as a short CPU run.  How many are kept matters:
 under the community (``nocs``) protocol every kept detection enters the per-class AP, and a
 low-scored duplicate of a true positive in another class is a false positive of that class,
 while more detections can also raise recall; ``evaluation.top_n`` / ``score_threshold`` in
-params.yaml set N and the threshold (DINO keeps 300 of 900 x 91; our default is 100).
+params.yaml set N and the threshold (DINO keeps 300 of 900 x 91; our default is 100), and
+``evaluation.selection`` / ``nms_iou`` / ``nms_class_wise`` the rest (:class:`PostprocessOptions`).
 
 For each detection: the class id (**1-based**, the datasets' ids), its score, the 2D box in
 pixels (xyxy, scaled by the unpadded input size or by ``box_sizes``), R (3, 3), t (3,) metres
@@ -21,17 +27,61 @@ detection's class when the heads are class-wise.
 
 from __future__ import annotations
 
+from dataclasses import asdict, dataclass
 from typing import Any, Mapping, Sequence
 
 import numpy as np
 import torch
 from torch import Tensor
 
-from .geometry.boxes import box_cxcywh_to_xyxy
+from .geometry.boxes import box_cxcywh_to_xyxy, nms
 
-__all__ = ["postprocess", "to_prediction_records", "SELECT_MODES"]
+__all__ = ["postprocess", "to_prediction_records", "PostprocessOptions", "SELECT_MODES"]
 
 SELECT_MODES = ("pairs", "argmax")
+
+
+@dataclass(frozen=True)
+class PostprocessOptions:
+    """How raw outputs become detections: the keyword arguments of :func:`postprocess` that
+    params.yaml's ``evaluation`` section sets (``top_n``, ``score_threshold``, ``selection``,
+    ``nms_iou``, ``nms_class_wise``), so inference, the in-training evaluator and the benchmarks
+    read them in one place."""
+
+    top_n: int = 100
+    score_threshold: float = 0.0
+    mode: str = "pairs"
+    nms_iou: float | None = None
+    nms_class_wise: bool = False
+
+    def __post_init__(self) -> None:
+        if self.mode not in SELECT_MODES:
+            raise ValueError(f"evaluation.selection {self.mode!r} not in {SELECT_MODES}")
+        if int(self.top_n) < 1:
+            raise ValueError(f"evaluation.top_n {self.top_n}: must be at least 1")
+        if self.nms_iou is not None and not 0.0 < float(self.nms_iou) < 1.0:
+            raise ValueError(f"evaluation.nms_iou {self.nms_iou}: a 2D IoU in (0, 1), or null for no NMS")
+
+    @classmethod
+    def from_params(cls, evaluation: Mapping[str, Any] | None, **overrides: Any) -> "PostprocessOptions":
+        """The options of a params ``evaluation`` section; ``overrides`` that are not None win."""
+        ev = dict(evaluation or {})
+        nms_iou = ev.get("nms_iou")
+        values = {
+            "top_n": int(ev.get("top_n", 100)),
+            "score_threshold": float(ev.get("score_threshold", 0.0)),
+            "mode": str(ev.get("selection", "pairs")),
+            "nms_iou": None if nms_iou is None else float(nms_iou),
+            "nms_class_wise": bool(ev.get("nms_class_wise", False)),
+        }
+        values.update({k: v for k, v in overrides.items() if v is not None})
+        if values["nms_iou"] is not None and float(values["nms_iou"]) <= 0.0:
+            values["nms_iou"] = None  # an override of 0 (or DINO's -1) turns a configured NMS off
+        return cls(**values)
+
+    def kwargs(self) -> dict[str, Any]:
+        """Keyword arguments for :func:`postprocess`."""
+        return asdict(self)
 
 
 def _wh(sizes: Tensor) -> Tensor:
@@ -47,6 +97,8 @@ def postprocess(
     score_threshold: float = 0.0,
     mode: str = "pairs",
     box_sizes: Tensor | Sequence[Sequence[int]] | None = None,
+    nms_iou: float | None = None,
+    nms_class_wise: bool = False,
 ) -> list[dict[str, np.ndarray]]:
     """Per-image detections from the final-layer outputs of :class:`yopo.model.yopo.YOPO`.
 
@@ -58,6 +110,9 @@ def postprocess(
         score_threshold: minimum score kept.
         mode: ``"pairs"`` or ``"argmax"`` (see the module docstring).
         box_sizes: (B, 2) (H, W) to scale the 2D boxes to instead (e.g. the original image).
+        nms_iou: None (default, as the paper) or a 2D IoU in (0, 1): greedy NMS over the
+            selected detections (:func:`yopo.geometry.boxes.nms`).
+        nms_class_wise: NMS only between detections of the same class.
 
     Returns per image a dict of numpy arrays (n detections, sorted by descending score):
     ``class_ids`` (n,) int64 1-based, ``scores`` (n,), ``boxes`` (n, 4) xyxy pixels and, with
@@ -65,6 +120,8 @@ def postprocess(
     """
     if mode not in SELECT_MODES:
         raise ValueError(f"postprocess: mode {mode!r} not in {SELECT_MODES}")
+    if nms_iou is not None and not 0.0 < float(nms_iou) < 1.0:
+        raise ValueError(f"postprocess: nms_iou {nms_iou} is not a 2D IoU in (0, 1) (None: no NMS)")
     logits = outputs["pred_logits"].float()
     bsz, nq, nc = logits.shape
     prob = logits.sigmoid()
@@ -84,6 +141,9 @@ def postprocess(
             c = cls[q]
         keep = scores >= score_threshold
         scores, q, c = scores[keep], q[keep], c[keep]
+        if nms_iou is not None:
+            kept = nms(boxes[b, q], scores, nms_iou, c if nms_class_wise else None)
+            scores, q, c = scores[kept], q[kept], c[kept]
         res = {
             "class_ids": (c + 1).cpu().numpy().astype(np.int64),
             "scores": scores.cpu().numpy().astype(np.float64),

@@ -30,6 +30,7 @@ import torch
 
 from .categories import CAMERA_INTRINSICS, CATEGORY_SETS, HOUSECAT, NOCS, REAL_INTRINSICS, CategorySet, intrinsics_matrix
 from .io import ConfigError, DataError, safe_torch_load, write_json_atomic
+from .postprocess import PostprocessOptions
 
 __all__ = [
     "Predictor",
@@ -150,6 +151,15 @@ class Predictor:
     device: torch.device
     top_n: int = 100
     score_threshold: float = 0.0
+    selection: str = "pairs"
+    nms_iou: float | None = None
+    nms_class_wise: bool = False
+
+    @property
+    def options(self) -> PostprocessOptions:
+        """The post-processing of :meth:`predict` (validated)."""
+        return PostprocessOptions(top_n=self.top_n, score_threshold=self.score_threshold, mode=self.selection,
+                                  nms_iou=self.nms_iou, nms_class_wise=self.nms_class_wise)
 
     @classmethod
     def from_checkpoint(
@@ -161,12 +171,15 @@ class Predictor:
         top_n: int | None = None,
         score_threshold: float | None = None,
         categories: str | None = None,
+        selection: str | None = None,
+        nms_iou: float | None = None,
+        nms_class_wise: bool | None = None,
     ) -> "Predictor":
         """Load ``checkpoint`` (``model.pt``, a training checkpoint or a bare state dict).
 
         The model section is the checkpoint's recorded params when present, else
-        ``load_params(params_path, variant)``; ``top_n`` / ``score_threshold`` default to the
-        params' ``evaluation`` section; ``categories`` (``nocs`` / ``housecat``) defaults to the
+        ``load_params(params_path, variant)``; ``top_n`` / ``score_threshold`` / ``selection`` /
+        ``nms_iou`` / ``nms_class_wise`` default to the params' ``evaluation`` section; ``categories`` (``nocs`` / ``housecat``) defaults to the
         recorded one or to the class count of the weights (6 NOCS, 10 HouseCat6D).
         """
         from .config import load_params
@@ -209,15 +222,14 @@ class Predictor:
         model.load_state_dict(state)
         dev = resolve_device(device)
         model.to(dev).eval()
-        ev = params.get("evaluation", {})
-        return cls(
-            model=model,
-            params=params,
-            categories=cats,
-            device=dev,
-            top_n=int(top_n if top_n is not None else ev.get("top_n", 100)),
-            score_threshold=float(score_threshold if score_threshold is not None else ev.get("score_threshold", 0.0)),
-        )
+        try:
+            opts = PostprocessOptions.from_params(params.get("evaluation"), top_n=top_n, score_threshold=score_threshold,
+                                                  mode=selection, nms_iou=nms_iou, nms_class_wise=nms_class_wise)
+        except ValueError as err:
+            raise ConfigError(str(err)) from None
+        return cls(model=model, params=params, categories=cats, device=dev, top_n=opts.top_n,
+                   score_threshold=opts.score_threshold, selection=opts.mode, nms_iou=opts.nms_iou,
+                   nms_class_wise=opts.nms_class_wise)
 
     @property
     def input_size(self) -> tuple[int, int] | None:
@@ -265,8 +277,7 @@ class Predictor:
         K_in = torch.as_tensor(np.stack([K for _, K in prepared]), dtype=torch.float32)
         out = self.model(batch.to(self.device), masks.to(self.device), intrinsics=K_in.to(self.device),
                          image_sizes=in_sizes.to(self.device))
-        return postprocess(out, in_sizes, top_n=self.top_n, score_threshold=self.score_threshold,
-                           box_sizes=orig_sizes)
+        return postprocess(out, in_sizes, box_sizes=orig_sizes, **self.options.kwargs())
 
 
 # --------------------------------------------------------------------------- batching drivers
@@ -463,6 +474,9 @@ def write_json_predictions(path: str | Path, results: list[dict[str, Any]], chec
         "categories": predictor.categories.name,
         "top_n": predictor.top_n,
         "score_threshold": predictor.score_threshold,
+        "selection": predictor.selection,
+        "nms_iou": predictor.nms_iou,
+        "nms_class_wise": predictor.nms_class_wise,
         "frames": "R, t: object -> OpenCV camera (x right, y down, z forward), metres; size: metric extents",
         "images": results,
     })

@@ -9,7 +9,7 @@ import pytest
 import torch
 
 from yopo.categories import NOCS, REAL_INTRINSICS, intrinsics_matrix
-from yopo.geometry.boxes import box_cxcywh_to_xyxy, box_xyxy_to_cxcywh, generalized_box_iou, mask_to_box
+from yopo.geometry.boxes import box_cxcywh_to_xyxy, box_xyxy_to_cxcywh, generalized_box_iou, mask_to_box, nms
 from yopo.geometry.camera import backproject, flip_intrinsics, project, scale_intrinsics
 from yopo.geometry.cuboids import cuboid_corners, projected_box, transform_points
 from yopo.geometry.rotations import (
@@ -93,6 +93,26 @@ def test_boxes_convert_and_giou():
     # IoU 0, hull area 3, union 2 -> GIoU = -1/3
     assert torch.allclose(generalized_box_iou(a, c), torch.tensor([[-1.0 / 3.0]]))
     assert torch.allclose(generalized_box_iou(a, a), torch.tensor([[1.0]]))
+
+
+def test_nms_worked_case():
+    # A and B: intersection 8 x 10, union 120 -> IoU 2/3; C overlaps neither; D is B shifted, IoU(B, D) = 1/3
+    boxes = torch.tensor([[0.0, 0.0, 10.0, 10.0], [2.0, 0.0, 12.0, 10.0], [50.0, 50.0, 60.0, 60.0],
+                          [7.0, 0.0, 17.0, 10.0]])
+    scores = torch.tensor([0.9, 0.8, 0.7, 0.6])
+    # IoU(A, D) = 3/17: D survives A; B is dropped by A, so it cannot drop D
+    assert nms(boxes, scores, 0.5).tolist() == [0, 2, 3]
+    assert nms(boxes, scores, 0.7).tolist() == [0, 1, 2, 3]      # 2/3 is not above 0.7
+    assert nms(boxes, scores, 0.3).tolist() == [0, 2, 3]
+    assert nms(boxes, scores, 0.1).tolist() == [0, 2]            # 3/17 > 0.1: A drops D as well
+    # class-wise: B of another class than A survives, and then drops D (1/3 > 0.3) of its own class
+    classes = torch.tensor([0, 1, 0, 1])
+    assert nms(boxes, scores, 0.3, classes).tolist() == [0, 1, 2]
+    # order follows the scores, not the input order; a zero-area box suppresses nothing
+    assert nms(boxes, torch.tensor([0.1, 0.8, 0.7, 0.6]), 0.5).tolist() == [1, 2, 3]  # B drops A
+    flat = torch.tensor([[0.0, 0.0, 0.0, 0.0], [0.0, 0.0, 0.0, 0.0]])
+    assert nms(flat, torch.tensor([0.5, 0.4]), 0.5).tolist() == [0, 1]
+    assert nms(torch.zeros(0, 4), torch.zeros(0), 0.5).tolist() == []
 
 
 def test_cuboid_projection_contains_centre():

@@ -133,6 +133,32 @@ def test_cli_images_mode_writes_json_and_pngs(checkpoint, tmp_path, capsys):
     assert sorted(p.name for p in (tmp_path / "viz").iterdir()) == ["img0_pred.png", "img1_pred.png", "img2_pred.png"]
 
 
+def test_selection_and_nms_come_from_params_or_flags(checkpoint, tmp_path):
+    from yopo.geometry.boxes import box_iou
+
+    img, K = _image(4), parse_intrinsics("real")
+    plain = Predictor.from_checkpoint(checkpoint, device="cpu", top_n=100)
+    assert (plain.selection, plain.nms_iou, plain.nms_class_wise) == ("pairs", None, False)  # params.yaml defaults
+    nms = Predictor.from_checkpoint(checkpoint, device="cpu", top_n=100, nms_iou=0.5)
+    d_plain, d_nms = plain.predict([img], [K])[0], nms.predict([img], [K])[0]
+    assert len(d_nms["scores"]) < len(d_plain["scores"]) == 100  # a random model's pairs share boxes
+    iou = box_iou(torch.as_tensor(d_nms["boxes"]), torch.as_tensor(d_nms["boxes"]))[0]
+    assert float((iou - torch.eye(len(iou))).max()) <= 0.5
+    assert np.allclose(d_nms["scores"][0], d_plain["scores"][0])  # the best detection always survives
+    argmax = Predictor.from_checkpoint(checkpoint, device="cpu", top_n=100, selection="argmax")
+    assert len(argmax.predict([img], [K])[0]["scores"]) == 50  # one per query (tiny: 50 queries)
+    with pytest.raises(ConfigError, match="evaluation.nms_iou 2.0"):
+        Predictor.from_checkpoint(checkpoint, device="cpu", nms_iou=2.0)
+    out = tmp_path / "preds.json"
+    cv2.imwrite(str(tmp_path / "a.png"), cv2.cvtColor(img, cv2.COLOR_RGB2BGR))
+    rc = main(["predict", str(tmp_path / "a.png"), "--checkpoint", str(checkpoint), "--intrinsics", "real",
+               "--out", str(out), "--top-n", "100", "--score-threshold", "0", "--nms-iou", "0.5",
+               "--nms-class-wise", "--device", "cpu"])
+    data = json.loads(out.read_text())
+    assert rc == 0 and data["nms_iou"] == 0.5 and data["nms_class_wise"] is True and data["selection"] == "pairs"
+    assert len(d_nms["scores"]) < len(data["images"][0]["detections"])  # class-wise keeps the pairs of one query
+
+
 def test_cli_needs_intrinsics_for_images(checkpoint, tmp_path, capsys):
     cv2.imwrite(str(tmp_path / "a.png"), _image(0))
     rc = main(["predict", str(tmp_path / "a.png"), "--checkpoint", str(checkpoint), "--out", str(tmp_path / "p.json")])

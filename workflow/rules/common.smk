@@ -251,7 +251,9 @@ def processes(wildcards):
     """Training processes of a job: one per GPU, or `cpu_processes` (DDP on Gloo) for a CPU backbone.
 
     CPU DDP keeps the global batch; on 2 cores it measured no faster than one 2-thread process for
-    the tiny model (the default is 1), it pays off on machines with many cores per job."""
+    the tiny model (the default is 1), it pays off on machines with many cores per job. (Two 1-thread
+    processes at global batch 4 give 1.56x the images/s of the shipped batch 2, but 0.65x the steps,
+    and scored lower in the demo's 15 minutes.)"""
     n = gpus(wildcards)
     return n if n else WF["backbones"][wildcards.backbone].get("cpu_processes", 1)
 
@@ -324,6 +326,15 @@ def ablation_predictions(wildcards):
     ts = test_set(ds)
     return predictions(ts["suite"], backbone_of_variant(wildcards.variant), wildcards.variant,
                        v.get("stage", "joint"), ds)
+
+
+def nms_flags():
+    """`yopo predict` NMS flags of params.yaml `evaluation` (explicit, so the rule's params change with them)."""
+    ev = config["evaluation"]
+    iou = ev.get("nms_iou")
+    if iou is None:
+        return "--nms-iou 0"
+    return f"--nms-iou {iou} --{'' if ev.get('nms_class_wise') else 'no-'}nms-class-wise"
 
 
 def protocol_of(dataset):

@@ -24,6 +24,8 @@ rule predict:
         variant=lambda wc: run_variant(wc.suite, wc.backbone, wc.variant),
         top_n=config["evaluation"]["top_n"],
         score_threshold=config["evaluation"]["score_threshold"],
+        selection=config["evaluation"].get("selection", "pairs"),
+        nms=nms_flags(),
         viz_images=WF["viz_images"],
         batch_size=lambda wc: 1 if WF["backbones"][wc.backbone]["gpu"] else 2,
     threads: 4
@@ -34,7 +36,8 @@ rule predict:
     shell:
         "OMP_NUM_THREADS={threads} {params.py} -m yopo predict --index {input.index} --checkpoint {input.model}"
         " --params params.yaml --variant {params.variant} --top-n {params.top_n}"
-        " --score-threshold {params.score_threshold} --batch-size {params.batch_size}"
+        " --score-threshold {params.score_threshold} --selection {params.selection} {params.nms}"
+        " --batch-size {params.batch_size}"
         " --out {output.predictions} --viz {output.viz} --viz-max {params.viz_images} 2>&1 | tee {log}"
 
 

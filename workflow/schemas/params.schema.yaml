@@ -281,6 +281,13 @@ properties:
       protocol: {enum: [nocs, strict, housecat], default: nocs}
       top_n: {$ref: "#/$defs/pos_int", default: 100}
       score_threshold: {type: number, minimum: 0, maximum: 1, default: 0.0}
+      selection: {enum: [pairs, argmax], default: pairs}
+      nms_iou:
+        oneOf:
+          - {type: "null"}
+          - {type: number, exclusiveMinimum: 0, exclusiveMaximum: 1}
+        default: null
+      nms_class_wise: {type: boolean, default: false}
       convention: {enum: [auto, srt, metric], default: auto}
       viz_examples: {$ref: "#/$defs/nonneg_int", default: 4}
       viz_score_threshold: {type: number, minimum: 0, maximum: 1, default: 0.3}

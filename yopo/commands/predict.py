@@ -42,6 +42,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--score-threshold", type=float, default=None,
                         help=f"drop detections scored lower (default {IMAGE_MODE_SCORE_THRESHOLD} for images, "
                              "evaluation.score_threshold for an index)")
+    parser.add_argument("--selection", default=None, choices=["pairs", "argmax"],
+                        help="pairs: the best (query, class) pairs (DINO); argmax: one detection per query "
+                             "(default evaluation.selection)")
+    parser.add_argument("--nms-iou", type=float, default=None,
+                        help="2D NMS at this IoU in (0, 1); 0 turns it off (default evaluation.nms_iou; the paper uses none)")
+    parser.add_argument("--nms-class-wise", default=None, action=argparse.BooleanOptionalAction,
+                        help="NMS only between detections of one class (default evaluation.nms_class_wise)")
     parser.add_argument("--categories", default=None, choices=["nocs", "housecat"],
                         help="category set of the model (default: recorded in the checkpoint or by class count)")
     parser.add_argument("--limit", type=int, default=None, help="index mode: only the first N images (smoke tests)")
@@ -64,9 +71,13 @@ def run(args: argparse.Namespace) -> int:
     if threshold is None and args.images:
         threshold = IMAGE_MODE_SCORE_THRESHOLD
     predictor = P.Predictor.from_checkpoint(args.checkpoint, args.params, args.variant, args.device,
-                                            args.top_n, threshold, args.categories)
+                                            args.top_n, threshold, args.categories, args.selection, args.nms_iou,
+                                            args.nms_class_wise)
+    nms = "off" if predictor.nms_iou is None else (
+        f"{predictor.nms_iou}" + (" class-wise" if predictor.nms_class_wise else " class-agnostic"))
     _log(f"predict: {args.checkpoint} on {predictor.device}, top_n={predictor.top_n}, "
-         f"score_threshold={predictor.score_threshold}, input size {predictor.input_size or 'native'}")
+         f"score_threshold={predictor.score_threshold}, selection={predictor.selection}, nms={nms}, "
+         f"input size {predictor.input_size or 'native'}")
     if args.images:
         K = P.parse_intrinsics(args.intrinsics)
         paths = P.list_images(args.images)

@@ -1,4 +1,4 @@
-"""2D box utilities in pure torch (no torchvision): format conversion, IoU, GIoU.
+"""2D box utilities in pure torch (no torchvision): format conversion, IoU, GIoU, NMS.
 
 ``cxcywh`` boxes are (centre x, centre y, width, height); ``xyxy`` are corners.
 The formulas are those of DETR's ``box_ops`` (Rezatofighi et al., GIoU, CVPR 2019).
@@ -61,6 +61,33 @@ def elementwise_generalized_box_iou(a: torch.Tensor, b: torch.Tensor) -> torch.T
     wh2 = (rb2 - lt2).clamp(min=0)
     hull = wh2[:, 0] * wh2[:, 1]
     return iou - (hull - union) / hull
+
+
+def nms(boxes: torch.Tensor, scores: torch.Tensor, iou_threshold: float,
+        classes: torch.Tensor | None = None) -> torch.Tensor:
+    """Greedy non-maximum suppression of xyxy ``boxes`` (N, 4) with ``scores`` (N,).
+
+    Returns the indices of the kept boxes by descending score. A box is dropped when its IoU
+    with a higher-scored kept box exceeds ``iou_threshold`` (the semantics of
+    ``torchvision.ops.nms``, which IDEA DINO's ``PostProcess`` calls); with ``classes`` (N,)
+    only boxes of the same class suppress each other (``torchvision.ops.batched_nms``).
+    Ties in score keep the earlier box.
+    """
+    n = int(boxes.shape[0])
+    if n == 0:
+        return torch.zeros(0, dtype=torch.long, device=boxes.device)
+    order = torch.argsort(scores, descending=True, stable=True)
+    b = boxes[order].float()
+    iou = box_iou(b, b)[0].nan_to_num(0.0)  # a zero-area box overlaps nothing
+    over = (iou > float(iou_threshold)).cpu().numpy()
+    if classes is not None:
+        c = classes[order].cpu().numpy()
+        over &= c[:, None] == c[None, :]
+    keep = np.ones(n, dtype=bool)
+    for i in range(n):  # N is the kept top-N of one image (100 by default): a short loop
+        if keep[i]:
+            keep[i + 1:] &= ~over[i, i + 1:]
+    return order[torch.from_numpy(np.flatnonzero(keep)).to(order.device)]
 
 
 def mask_to_box(mask: np.ndarray) -> np.ndarray | None:

@@ -34,6 +34,7 @@ from torch import nn
 from torch.utils.data import DataLoader, Dataset
 
 from ..io import ConfigError, YopoError, write_json_atomic
+from ..postprocess import PostprocessOptions
 from . import checkpoint as ckpt_mod
 from .checkpoint import CheckpointError, capture_rng_state, restore_rng_state, unwrap_model
 from .distributed import (DistInfo, ResumableDistributedSampler, SeededSampleDataset, all_reduce_sum, any_rank, max_over_ranks,
@@ -362,22 +363,22 @@ class HeldOutEvaluator:
     """``eval_fn`` for :class:`Trainer`: predictions on a held-out dataset -> the evaluation metrics.
 
     Runs the model in eval mode on the first ``max_images`` images (all when None) of ``dataset``
-    (a ``YopoDataset`` with ``train=False``), post-processes with ``yopo.postprocess`` (``top_n``,
-    ``score_threshold`` of ``params['evaluation']``), and evaluates with ``yopo.evaluation.evaluate``
+    (a ``YopoDataset`` with ``train=False``), post-processes with ``yopo.postprocess`` (``options``:
+    ``top_n``, ``score_threshold``, selection and NMS of ``params['evaluation']``, see
+    :class:`yopo.postprocess.PostprocessOptions`), and evaluates with ``yopo.evaluation.evaluate``
     under ``protocol``. Returns the mean metrics in percent with lower-case keys (``iou25``,
     ``iou50``, ``iou75``, ``5deg2cm``, ..., ``10deg10cm``, ``10deg``, ``10cm``) and ``eval_images``.
     If ``predictions_dir`` is given, the records are also written there (``step_XXXXXXX.npz``).
     """
 
     def __init__(self, dataset: Dataset, collate_fn: Callable, device: torch.device | str, protocol: str = "nocs",
-                 top_n: int = 100, score_threshold: float = 0.0, max_images: int | None = None,
+                 options: PostprocessOptions | None = None, max_images: int | None = None,
                  batch_size: int = 4, predictions_dir: str | Path | None = None) -> None:
         self.dataset = dataset
         self.collate_fn = collate_fn
         self.device = torch.device(device)
         self.protocol = protocol
-        self.top_n = top_n
-        self.score_threshold = score_threshold
+        self.options = options if options is not None else PostprocessOptions()
         n = len(dataset)  # type: ignore[arg-type]
         self.indices = list(range(n if max_images is None else min(n, int(max_images))))
         self.batch_size = batch_size
@@ -393,7 +394,7 @@ class HeldOutEvaluator:
             intrinsics = torch.stack([t["K"] for t in targets]).to(self.device, images.dtype)
             sizes = torch.stack([t["size_hw"] for t in targets]).to(self.device)
             outputs = model(images, masks, intrinsics, sizes)
-            dets = postprocess(outputs, sizes.cpu(), top_n=self.top_n, score_threshold=self.score_threshold)
+            dets = postprocess(outputs, sizes.cpu(), **self.options.kwargs())
             records.extend(to_prediction_records(dets, targets))
         return records
 
@@ -917,8 +918,7 @@ def run_training(params: Mapping[str, Any], train_index: Sequence[str], out: str
         ev = params.get("evaluation", {})
         val_set = build_dataset(val_index, dict(params), train=False)
         eval_fn = HeldOutEvaluator(val_set, collate_fn, dev, protocol=ev.get("protocol", "nocs"),
-                                   top_n=ev.get("top_n", 100), score_threshold=ev.get("score_threshold", 0.0),
-                                   max_images=params["train"].get("eval_max_images"),
+                                   options=PostprocessOptions.from_params(ev), max_images=params["train"].get("eval_max_images"),
                                    batch_size=settings.batch_size_per_gpu)
     extra = {"variant": params.get("_variant", "base"), "finetune": bool(finetune),
              "train_index": [str(p) for p in train_index], "val_index": str(val_index) if val_index else None,
