@@ -14,9 +14,11 @@ checkpoint's recorded params), scores it under ``--protocol``, then prints
    metrics again with one or more predicted components replaced by the overlapping GT's.
 
     OMP_NUM_THREADS=2 python benchmarks/bench_error_analysis.py \\
-        --checkpoint results/train/synthetic_tiny/rft/model.pt --index results/index/synthetic_real_test
+        --checkpoint results/runs/synthetic/tiny/base/rft/model.pt --index results/index/synthetic_real_test
 
-``--json`` also writes every figure. Runs on CPU in about a minute for the 96-image synthetic test
+The selection is the checkpoint's ``evaluation`` section unless ``--selection`` / ``--nms-iou`` /
+``--[no-]nms-class-wise`` say otherwise (e.g. ``--nms-iou 0.5 --nms-class-wise`` shows what NMS
+leaves of the duplicates). ``--json`` also writes every figure. Runs on CPU in about a minute for the 96-image synthetic test
 split; nothing is downloaded.
 """
 
@@ -50,18 +52,21 @@ def analyse(records: list[dict], categories, protocol: str, focal_px: float | No
         m = evaluate(recs, protocol)["mean"]
         return {k: m.get(k) for k in SHOWN}
 
+    def cm(metres):  # None (no detection found: nothing to take the median of) stays None in the JSON
+        return None if metres is None else 100 * metres
+
     errs = pose_errors_of_detections(records, protocol, iou_threshold, focal_px)
     per_class = {}
     for c in sorted(set(errs["class_id"].tolist())):
         sel = errs["class_id"] == c
         per_class[categories.class_name(int(c))] = {
-            "n": int(sel.sum()), "z_abs_cm": 100 * _median(np.abs(errs["z"][sel])), "z_signed_cm": 100 * float(errs["z"][sel].mean()),
+            "n": int(sel.sum()), "z_abs_cm": cm(_median(np.abs(errs["z"][sel]))), "z_signed_cm": 100 * float(errs["z"][sel].mean()),
             "uv": _median(errs["uv"][sel]), "rot_deg": _median(errs["rot_deg"][sel]), "size_rel": _median(errs["size_rel"][sel])}
     return {
         "protocol": protocol, "images": len(records), "model": scores(records),
         "breakdown": error_breakdown(records, iou_threshold),
         "pose_errors": {"found": int(errs["found"]), "n_gt": int(errs["n_gt"]),
-                        "z_abs_cm": 100 * (_median(np.abs(errs["z"])) or float("nan")),
+                        "z_abs_cm": cm(_median(np.abs(errs["z"]))),
                         "uv": _median(errs["uv"]), "rot_deg": _median(errs["rot_deg"]),
                         "size_rel": _median(errs["size_rel"]), "per_class": per_class},
         "oracle": {"+gt " + ",".join(c): scores(substitute_ground_truth(records, c, oracle_min_iou)) for c in ORACLES},
@@ -101,6 +106,12 @@ def main(argv=None) -> int:
     ap.add_argument("--max-images", type=int, default=None)
     ap.add_argument("--threads", type=int, default=None, help="torch threads (default: OMP_NUM_THREADS / torch's)")
     ap.add_argument("--json", default=None, help="also write the figures to this JSON file")
+    ap.add_argument("--selection", default=None, choices=["pairs", "argmax"],
+                    help="detection selection (default: the checkpoint's evaluation.selection)")
+    ap.add_argument("--nms-iou", type=float, default=None,
+                    help="2D NMS at this IoU; 0 turns it off (default: the checkpoint's evaluation.nms_iou)")
+    ap.add_argument("--nms-class-wise", default=None, action=argparse.BooleanOptionalAction,
+                    help="NMS only within a class (default: the checkpoint's evaluation.nms_class_wise)")
     a = ap.parse_args(argv)
     sys.path.insert(0, str(REPO))
     import torch
@@ -110,7 +121,8 @@ def main(argv=None) -> int:
 
     if a.threads:
         torch.set_num_threads(a.threads)
-    predictor = Predictor.from_checkpoint(a.checkpoint, a.params, a.variant, device="cpu")
+    predictor = Predictor.from_checkpoint(a.checkpoint, a.params, a.variant, device="cpu", selection=a.selection,
+                                          nms_iou=a.nms_iou, nms_class_wise=a.nms_class_wise)
     records, index = predict_index(predictor, a.index, limit=a.max_images, log=lambda s: print(s, file=sys.stderr))
     for i, rec in enumerate(records):
         rec["gt_boxes"] = index[i].box_direct

@@ -227,5 +227,10 @@ def test_error_analysis_benchmark_reports_every_table_on_an_index(checkpoint, te
     for row in rep["breakdown"]["top"]:
         assert sum(row[k] for k in ERROR_KINDS) == row["k"] <= rep["breakdown"]["n_pred"]
     assert len(rep["oracle"]) == len(bench.ORACLES) and "+gt z,uv,rot,size" in rep["oracle"]
+    # with NMS the duplicates of the same predictions are gone (a random model: many pairs share a box)
+    assert bench.main(["--checkpoint", str(checkpoint), "--index", str(test_index), "--json", str(out),
+                       "--nms-iou", "0.5"]) == 0
+    with_nms = json.loads(out.read_text())["breakdown"]
+    assert with_nms["n_pred"] < rep["breakdown"]["n_pred"]
     printed = capsys.readouterr().out
     assert "| model |" in printed and "| top K |" in printed and "false positives" in printed
