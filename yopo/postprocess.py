@@ -41,6 +41,14 @@ __all__ = ["postprocess", "to_prediction_records", "PostprocessOptions", "SELECT
 SELECT_MODES = ("pairs", "argmax")
 
 
+def _check_selection(mode: str, nms_iou: float | None, mode_name: str, nms_name: str) -> None:
+    """The checks of :func:`postprocess` and :class:`PostprocessOptions`, each naming its own key."""
+    if mode not in SELECT_MODES:
+        raise ValueError(f"{mode_name} {mode!r} not in {SELECT_MODES}")
+    if nms_iou is not None and not 0.0 < float(nms_iou) < 1.0:
+        raise ValueError(f"{nms_name} {nms_iou}: a 2D IoU in (0, 1), or null for no NMS")
+
+
 @dataclass(frozen=True)
 class PostprocessOptions:
     """How raw outputs become detections: the keyword arguments of :func:`postprocess` that
@@ -55,12 +63,9 @@ class PostprocessOptions:
     nms_class_wise: bool = False
 
     def __post_init__(self) -> None:
-        if self.mode not in SELECT_MODES:
-            raise ValueError(f"evaluation.selection {self.mode!r} not in {SELECT_MODES}")
+        _check_selection(self.mode, self.nms_iou, "evaluation.selection", "evaluation.nms_iou")
         if int(self.top_n) < 1:
             raise ValueError(f"evaluation.top_n {self.top_n}: must be at least 1")
-        if self.nms_iou is not None and not 0.0 < float(self.nms_iou) < 1.0:
-            raise ValueError(f"evaluation.nms_iou {self.nms_iou}: a 2D IoU in (0, 1), or null for no NMS")
 
     @classmethod
     def from_params(cls, evaluation: Mapping[str, Any] | None, **overrides: Any) -> "PostprocessOptions":
@@ -118,10 +123,7 @@ def postprocess(
     ``class_ids`` (n,) int64 1-based, ``scores`` (n,), ``boxes`` (n, 4) xyxy pixels and, with
     the pose head, ``R`` (n, 3, 3), ``t`` (n, 3) metres, ``size`` (n, 3) metres.
     """
-    if mode not in SELECT_MODES:
-        raise ValueError(f"postprocess: mode {mode!r} not in {SELECT_MODES}")
-    if nms_iou is not None and not 0.0 < float(nms_iou) < 1.0:
-        raise ValueError(f"postprocess: nms_iou {nms_iou} is not a 2D IoU in (0, 1) (None: no NMS)")
+    _check_selection(mode, nms_iou, "postprocess: mode", "postprocess: nms_iou")
     logits = outputs["pred_logits"].float()
     bsz, nq, nc = logits.shape
     prob = logits.sigmoid()

@@ -179,8 +179,9 @@ class Predictor:
 
         The model section is the checkpoint's recorded params when present, else
         ``load_params(params_path, variant)``; ``top_n`` / ``score_threshold`` / ``selection`` /
-        ``nms_iou`` / ``nms_class_wise`` default to the params' ``evaluation`` section; ``categories`` (``nocs`` / ``housecat``) defaults to the
-        recorded one or to the class count of the weights (6 NOCS, 10 HouseCat6D).
+        ``nms_iou`` / ``nms_class_wise`` default to the params' ``evaluation`` section;
+        ``categories`` (``nocs`` / ``housecat``) defaults to the recorded one or to the class count
+        of the weights (6 NOCS, 10 HouseCat6D).
         """
         from .config import load_params
         from .model import build_model

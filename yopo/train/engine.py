@@ -918,7 +918,8 @@ def run_training(params: Mapping[str, Any], train_index: Sequence[str], out: str
         ev = params.get("evaluation", {})
         val_set = build_dataset(val_index, dict(params), train=False)
         eval_fn = HeldOutEvaluator(val_set, collate_fn, dev, protocol=ev.get("protocol", "nocs"),
-                                   options=PostprocessOptions.from_params(ev), max_images=params["train"].get("eval_max_images"),
+                                   options=PostprocessOptions.from_params(ev),
+                                   max_images=params["train"].get("eval_max_images"),
                                    batch_size=settings.batch_size_per_gpu)
     extra = {"variant": params.get("_variant", "base"), "finetune": bool(finetune),
              "train_index": [str(p) for p in train_index], "val_index": str(val_index) if val_index else None,
