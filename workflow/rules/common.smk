@@ -329,12 +329,14 @@ def ablation_predictions(wildcards):
 
 
 def nms_flags():
-    """`yopo predict` NMS flags of params.yaml `evaluation` (explicit, so the rule's params change with them)."""
+    """`yopo predict` NMS flags of params.yaml `evaluation` (explicit, so the rule's params change with them).
+
+    The keys are read with [], as `top_n`: the schema validation in the Snakefile fills their defaults.
+    """
     ev = config["evaluation"]
-    iou = ev.get("nms_iou")
-    if iou is None:
+    if ev["nms_iou"] is None:
         return "--nms-iou 0"
-    return f"--nms-iou {iou} --{'' if ev.get('nms_class_wise') else 'no-'}nms-class-wise"
+    return f"--nms-iou {ev['nms_iou']} --{'' if ev['nms_class_wise'] else 'no-'}nms-class-wise"
 
 
 def protocol_of(dataset):

@@ -24,7 +24,7 @@ rule predict:
         variant=lambda wc: run_variant(wc.suite, wc.backbone, wc.variant),
         top_n=config["evaluation"]["top_n"],
         score_threshold=config["evaluation"]["score_threshold"],
-        selection=config["evaluation"].get("selection", "pairs"),
+        selection=config["evaluation"]["selection"],
         nms=nms_flags(),
         viz_images=WF["viz_images"],
         batch_size=lambda wc: 1 if WF["backbones"][wc.backbone]["gpu"] else 2,
