@@ -221,11 +221,6 @@ variants:
       train: {input_size: [320, 240], batch_size_per_gpu: 2, global_batch_size: 2, lr: 2.0e-4, lr_backbone: 2.0e-4,
               warmup_steps: 50, epochs: 12, lr_drop_epochs: [10], max_minutes: 18, budget_schedule: true,
               pose_loss_warmup_steps: 1000, checkpoint_every_steps: 100, log_every_steps: 10, eval_every_epochs: 10}
-      # lambda_depth 20 instead of the paper's 50 (Table 4 ablates 5 and 50): trained from scratch, the tiny
-      # model's depth error is large for thousands of steps, and at 50 its term dominates the clipped
-      # gradient and slows the detector (10-min runs: 5 / 10 / 20 / 30 / 50 / 200 -> IoU25 7.6 / 9.6 /
-      # 10.0 / 8.5 / 6.7 / 3.7, 10cm 8.6 / 12.2 / 14.5 / 12.3 / 11.7 / 6.5; README, Training)
-      loss: {depth: 20.0}
   swinl:
     description: Swin-L backbone (workflow backbone wildcard swinl; paper's YOPO Swin-L)
     overrides:

@@ -81,7 +81,6 @@ def test_tiny_yopo_overfits_four_synthetic_images():
 
     # the tiny variant with the paper's head/matcher/loss defaults, narrowed further for the CPU
     p = load_params(variant="tiny", validate_variants=False)
-    p["loss"] = load_params(validate_variants=False)["loss"]  # the paper's weights (tiny lowers lambda_depth)
     p["model"].update(hidden_dim=64, nheads=4, enc_layers=1, dec_layers=2, dim_feedforward=128, num_queries=20)
     p["model"]["dn"]["number"] = 2  # DINO's rule: 2 x 2 = 4 CDN groups
     model = build_model(p, num_classes=NOCS.num_classes)

@@ -145,13 +145,8 @@ def test_weight_dict_stages_and_total_loss():
         for i in range(L - 1):
             assert f"{t}_{i}" in wd and f"{t}_dn_{i}" in wd
     assert f"loss_ce_{L - 1}" not in wd
-    # the paper's weights in the base params; tiny lowers only lambda_depth (params.yaml, variants.tiny)
-    paper = build_criterion(load_params(validate_variants=False), C).weight_dict
-    assert paper["loss_depth"] == 50.0 and paper["loss_scale"] == 5.0 and paper["loss_rot"] == 5.0
-    assert paper["loss_center2d"] == 5.0 and paper["loss_ce"] == 1.0 and paper["loss_bbox"] == 5.0 and paper["loss_giou"] == 2.0
-    assert {k: v for k, v in wd.items() if not k.startswith("loss_depth")} == {
-        k: v for k, v in paper.items() if k in wd and not k.startswith("loss_depth")}
-    assert wd["loss_depth"] == wd["loss_depth_dn"] == wd["loss_depth_interm"] == 20.0
+    assert wd["loss_depth"] == 50.0 and wd["loss_scale"] == 5.0 and wd["loss_rot"] == 5.0 and wd["loss_center2d"] == 5.0
+    assert wd["loss_ce"] == 1.0 and wd["loss_bbox"] == 5.0 and wd["loss_giou"] == 2.0
     p2 = load_params(variant="tiny", validate_variants=False)
     p2["model"]["pose_head"]["dn_pose_loss"] = False
     wd2 = build_criterion(p2, C).weight_dict
