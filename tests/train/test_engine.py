@@ -107,6 +107,22 @@ def test_pose_loss_warmup_scales_only_the_pose_terms():
     params["train"]["pose_loss_warmup_steps"] = 40
     assert settings_from_params(params).pose_loss_warmup_steps == 40
     assert settings_from_params(params, finetune=True).pose_loss_warmup_steps == 0
+    step.pose_weight = 0.0  # a delayed ramp: the pose terms are still computed and logged
+    total, terms = step(model, batch)
+    assert float(total) == pytest.approx(6.0) and set(terms) == set(Criterion.weight_dict)
+
+
+def test_pose_loss_factor_delays_then_ramps():
+    from yopo.train.engine import pose_loss_factor
+
+    assert [pose_loss_factor(k, 4) for k in range(5)] == [0.25, 0.5, 0.75, 1.0, 1.0]
+    assert [pose_loss_factor(k, 4, warmup_start=3) for k in range(9)] == [0, 0, 0, 0.25, 0.5, 0.75, 1.0, 1.0, 1.0]
+    assert [pose_loss_factor(k, 0, warmup_start=2) for k in range(4)] == [0, 0, 1.0, 1.0]
+    assert pose_loss_factor(0, 0) == 1.0
+    params = load_params()
+    params["train"]["pose_loss_warmup_start"] = 30
+    assert settings_from_params(params).pose_loss_warmup_start == 30
+    assert settings_from_params(params, finetune=True).pose_loss_warmup_start == 0
 
 
 def test_warmup_and_cosine():

@@ -254,6 +254,7 @@ properties:
         default: null
       budget_schedule: {type: boolean, default: false}
       pose_loss_warmup_steps: {$ref: "#/$defs/nonneg_int", default: 0}
+      pose_loss_warmup_start: {$ref: "#/$defs/nonneg_int", default: 0}
       dvclive: {type: boolean, default: false}
 
   finetune:

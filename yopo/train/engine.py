@@ -43,7 +43,7 @@ from .logging import TrainLogger
 
 __all__ = [
     "TrainSettings", "derive_accumulation", "build_param_groups", "build_adamw", "OPTIMIZER_IMPLS", "LRSchedule",
-    "ModelEMA", "Trainer",
+    "ModelEMA", "Trainer", "pose_loss_factor",
     "TrainResult", "NonFiniteLossError", "TrainingOOMError", "YopoStep", "settings_from_params",
 ]
 
@@ -92,6 +92,7 @@ class TrainSettings:
     max_minutes: float | None = None        # training wall-clock budget (CPU demo; evaluation excluded); None: no limit
     budget_schedule: bool = False           # the lr schedule also advances with the time budget (see LRSchedule.factor)
     pose_loss_warmup_steps: int = 0         # pose loss weights ramp linearly from 0 to 1 over these steps (0: off)
+    pose_loss_warmup_start: int = 0         # ... after this many detection-only steps (pose weights 0 until then)
     find_unused_parameters: bool = False
     dvclive: bool = False
 
@@ -119,6 +120,7 @@ def settings_from_params(params: Mapping[str, Any], finetune: bool = False) -> T
         eval_every_epochs=tr.get("eval_every_epochs", 1), eval_every_steps=tr.get("eval_every_steps", 0),
         max_minutes=tr.get("max_minutes"), budget_schedule=bool(tr.get("budget_schedule", False)),
         pose_loss_warmup_steps=int(tr.get("pose_loss_warmup_steps", 0)),
+        pose_loss_warmup_start=int(tr.get("pose_loss_warmup_start", 0)),
         find_unused_parameters=bool(params.get("distributed", {}).get("find_unused_parameters", False)),
         dvclive=bool(tr.get("dvclive", False)),
     )
@@ -130,6 +132,7 @@ def settings_from_params(params: Mapping[str, Any], finetune: bool = False) -> T
         s.lr_drop_epochs = tuple(ft["lr_drop_epochs"])
         s.warmup_steps = ft.get("warmup_steps", 0)
         s.pose_loss_warmup_steps = 0  # RFT starts from a model that already has its pose heads
+        s.pose_loss_warmup_start = 0
     return s
 
 
@@ -191,6 +194,17 @@ def build_adamw(groups: list[dict[str, Any]], lr: float, weight_decay: float, im
             raise ConfigError(f"train.optimizer_impl: fused AdamW is not available here ({err}); "
                               "use auto, foreach or for_loop") from err
         return torch.optim.AdamW(groups, **kwargs)
+
+
+def pose_loss_factor(step: int, warmup_steps: int, warmup_start: int = 0) -> float:
+    """Factor on every pose loss weight before optimizer step ``step`` (0-based): 0 for the first
+    ``warmup_start`` steps (detection only), then a linear ramp to 1 over ``warmup_steps``
+    (``train.pose_loss_warmup_start`` / ``pose_loss_warmup_steps``). A pure function of the step, so a
+    resumed run ramps exactly as an uninterrupted one."""
+    done = step + 1 - int(warmup_start)
+    if done <= 0:
+        return 0.0
+    return 1.0 if warmup_steps <= 0 else min(1.0, done / int(warmup_steps))
 
 
 class LRSchedule:
@@ -355,7 +369,8 @@ class YopoStep:
 
             weight_dict = {k: w * self.pose_weight if is_pose_term(k) else w for k, w in weight_dict.items()}
         total = total_loss(loss_dict, weight_dict)
-        terms = {k: v for k, v in loss_dict.items() if weight_dict.get(k, 0) != 0}
+        # pose terms are logged while their warm-up weight is still 0
+        terms = {k: v for k, v in loss_dict.items() if self.criterion.weight_dict.get(k, 0) != 0}
         return total, terms
 
 
@@ -646,9 +661,10 @@ class Trainer:
 
     def _train_step(self, it: Iterable, epoch: int) -> tuple[dict[str, float], float | None]:
         self.model.train()
-        if self.s.pose_loss_warmup_steps > 0 and hasattr(self.step_fn, "pose_weight"):
+        if (self.s.pose_loss_warmup_steps > 0 or self.s.pose_loss_warmup_start > 0) and hasattr(self.step_fn, "pose_weight"):
             # a pure function of the step, so a resumed run ramps exactly as an uninterrupted one
-            self.step_fn.pose_weight = min(1.0, (self.global_step + 1) / self.s.pose_loss_warmup_steps)
+            self.step_fn.pose_weight = pose_loss_factor(self.global_step, self.s.pose_loss_warmup_steps,
+                                                        self.s.pose_loss_warmup_start)
         sums: dict[str, float] = {}
         for micro in range(self.accum):
             batch = next(it)  # type: ignore[call-overload]
