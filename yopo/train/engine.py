@@ -340,7 +340,7 @@ class YopoStep:
     def __init__(self, criterion: nn.Module, device: torch.device | str) -> None:
         self.criterion = criterion
         self.device = torch.device(device)
-        # factor on every pose term's weight (train.pose_loss_warmup_steps; the Trainer sets it per step)
+        # factor on every pose term's weight (pose_loss_factor of train.pose_loss_warmup_*; the Trainer sets it per step)
         self.pose_weight = 1.0
 
     @staticmethod
@@ -661,8 +661,7 @@ class Trainer:
 
     def _train_step(self, it: Iterable, epoch: int) -> tuple[dict[str, float], float | None]:
         self.model.train()
-        if (self.s.pose_loss_warmup_steps > 0 or self.s.pose_loss_warmup_start > 0) and hasattr(self.step_fn, "pose_weight"):
-            # a pure function of the step, so a resumed run ramps exactly as an uninterrupted one
+        if hasattr(self.step_fn, "pose_weight"):  # 1.0 at every step when both warm-up knobs are 0
             self.step_fn.pose_weight = pose_loss_factor(self.global_step, self.s.pose_loss_warmup_steps,
                                                         self.s.pose_loss_warmup_start)
         sums: dict[str, float] = {}
