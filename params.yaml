@@ -142,6 +142,8 @@ train:
   pose_loss_warmup_steps: 0   # pose loss weights ramp from 0 to 1 over these optimizer steps (0: off, paper);
                               # lets a from-scratch detector find objects before the pose terms share its features
   pose_loss_warmup_start: 0   # optimizer steps of detection only (pose loss weights 0) before that ramp (0: off, paper)
+  pose_loss_scale_before_drop: 1.0  # pose loss weights x this until the first lr drop (step schedule; 1.0: paper):
+                              # below 1 the detector gets more of the shared trunk at the high lr
   dvclive: false              # also log with dvclive (Live(dvcyaml=False)) when it is installed
 
 finetune:                     # RFT: fine-tuning on REAL275 from the joint checkpoint
@@ -219,11 +221,12 @@ variants:
       # schedule knobs for learning from scratch in a CPU budget: batch 2 (more updates per image seen),
       # one lr for all parameters (the backbone is not pre-trained), short warm-up, the drop at 10/12 of the
       # epochs or of the time budget (budget_schedule); detection alone for the first 1000 steps, then the
-      # pose losses ramped in over 1000 (from step 0 the pose terms slow the from-scratch detector)
+      # pose losses ramped in over 1000 (from step 0 the pose terms slow the from-scratch detector), at half
+      # weight until the lr drop, full weight after it
       train: {input_size: [320, 240], batch_size_per_gpu: 2, global_batch_size: 2, lr: 2.0e-4, lr_backbone: 2.0e-4,
               warmup_steps: 50, epochs: 12, lr_drop_epochs: [10], max_minutes: 18, budget_schedule: true,
-              pose_loss_warmup_start: 1000, pose_loss_warmup_steps: 1000, checkpoint_every_steps: 100, log_every_steps: 10,
-              eval_every_epochs: 10}
+              pose_loss_warmup_start: 1000, pose_loss_warmup_steps: 1000, pose_loss_scale_before_drop: 0.5,
+              checkpoint_every_steps: 100, log_every_steps: 10, eval_every_epochs: 10}
   swinl:
     description: Swin-L backbone (workflow backbone wildcard swinl; paper's YOPO Swin-L)
     overrides:

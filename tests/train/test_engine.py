@@ -125,6 +125,43 @@ def test_pose_loss_factor_delays_then_ramps():
     assert settings_from_params(params, finetune=True).pose_loss_warmup_start == 0
 
 
+def test_pose_loss_scale_before_the_first_lr_drop():
+    from yopo.train.engine import pose_loss_factor
+
+    # the scale multiplies the ramp until the first drop, then the weights are the paper's
+    assert [pose_loss_factor(k, 2, 1, 0.5, lr_dropped=False) for k in range(4)] == [0, 0.25, 0.5, 0.5]
+    assert [pose_loss_factor(k, 2, 1, 0.5, lr_dropped=True) for k in range(4)] == [0, 0.5, 1.0, 1.0]
+    assert pose_loss_factor(5, 0, 0, 0.5) == 1.0  # lr_dropped defaults to True: no scaling unless asked
+    s = LRSchedule("step", steps_per_epoch=10, total_steps=60, drop_epochs=[4, 5], gamma=0.1)
+    assert [s.drops_passed(k) for k in (0, 39, 40, 49, 50, 59)] == [0, 0, 1, 1, 2, 2]
+    assert s.drops_passed(0, budget_progress=0.7) == 1  # the budget schedule's drop counts too
+    assert LRSchedule("cosine", 10, 60).drops_passed(59) == 0
+    params = load_params()
+    params["train"]["pose_loss_scale_before_drop"] = 0.5
+    assert settings_from_params(params).pose_loss_scale_before_drop == 0.5
+    assert settings_from_params(params, finetune=True).pose_loss_scale_before_drop == 1.0
+    params["train"]["lr_schedule"] = "cosine"
+    with pytest.raises(ConfigError, match=r"train.pose_loss_scale_before_drop=0.5.*'cosine'"):
+        settings_from_params(params)
+
+
+def test_trainer_scales_the_pose_weights_until_the_lr_drop(tmp_path):
+    seen = []
+
+    class Recorder(ToyStep):
+        pose_weight = 1.0
+
+        def __call__(self, model, batch):
+            seen.append(self.pose_weight)
+            return super().__call__(model, batch)
+
+    st = toy_settings(epochs=2, lr_drop_epochs=(1,), pose_loss_scale_before_drop=0.25)
+    tr = make_trainer(tmp_path, st, step_fn=Recorder())
+    tr.fit()
+    half = tr.steps_per_epoch * tr.accum  # calls per epoch (one per micro-batch)
+    assert seen == [0.25] * half + [1.0] * half
+
+
 def test_warmup_and_cosine():
     w = LRSchedule("step", 10, 100, drop_epochs=[], warmup_steps=4)
     assert [w.factor(k) for k in range(5)] == [0.25, 0.5, 0.75, 1.0, 1.0]

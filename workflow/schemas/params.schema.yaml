@@ -255,6 +255,7 @@ properties:
       budget_schedule: {type: boolean, default: false}
       pose_loss_warmup_steps: {$ref: "#/$defs/nonneg_int", default: 0}
       pose_loss_warmup_start: {$ref: "#/$defs/nonneg_int", default: 0}
+      pose_loss_scale_before_drop: {type: number, minimum: 0, default: 1.0}
       dvclive: {type: boolean, default: false}
 
   finetune:

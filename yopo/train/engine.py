@@ -93,6 +93,7 @@ class TrainSettings:
     budget_schedule: bool = False           # the lr schedule also advances with the time budget (see LRSchedule.factor)
     pose_loss_warmup_steps: int = 0         # pose loss weights ramp linearly from 0 to 1 over these steps (0: off)
     pose_loss_warmup_start: int = 0         # ... after this many detection-only steps (pose weights 0 until then)
+    pose_loss_scale_before_drop: float = 1.0  # pose weights x this until the first lr drop (step schedule)
     find_unused_parameters: bool = False
     dvclive: bool = False
 
@@ -121,6 +122,7 @@ def settings_from_params(params: Mapping[str, Any], finetune: bool = False) -> T
         max_minutes=tr.get("max_minutes"), budget_schedule=bool(tr.get("budget_schedule", False)),
         pose_loss_warmup_steps=int(tr.get("pose_loss_warmup_steps", 0)),
         pose_loss_warmup_start=int(tr.get("pose_loss_warmup_start", 0)),
+        pose_loss_scale_before_drop=float(tr.get("pose_loss_scale_before_drop", 1.0)),
         find_unused_parameters=bool(params.get("distributed", {}).get("find_unused_parameters", False)),
         dvclive=bool(tr.get("dvclive", False)),
     )
@@ -133,6 +135,11 @@ def settings_from_params(params: Mapping[str, Any], finetune: bool = False) -> T
         s.warmup_steps = ft.get("warmup_steps", 0)
         s.pose_loss_warmup_steps = 0  # RFT starts from a model that already has its pose heads
         s.pose_loss_warmup_start = 0
+        s.pose_loss_scale_before_drop = 1.0
+    if s.pose_loss_scale_before_drop != 1.0 and s.lr_schedule != "step":
+        raise ConfigError(f"train.pose_loss_scale_before_drop={s.pose_loss_scale_before_drop}: it applies until the "
+                          f"first lr drop, which train.lr_schedule={s.lr_schedule!r} does not have; use "
+                          "lr_schedule: step or set it to 1.0")
     return s
 
 
@@ -196,15 +203,19 @@ def build_adamw(groups: list[dict[str, Any]], lr: float, weight_decay: float, im
         return torch.optim.AdamW(groups, **kwargs)
 
 
-def pose_loss_factor(step: int, warmup_steps: int, warmup_start: int = 0) -> float:
+def pose_loss_factor(step: int, warmup_steps: int, warmup_start: int = 0, scale_before_drop: float = 1.0,
+                     lr_dropped: bool = True) -> float:
     """Factor on every pose loss weight before optimizer step ``step`` (0-based): 0 for the first
     ``warmup_start`` steps (detection only), then a linear ramp to 1 over ``warmup_steps``
-    (``train.pose_loss_warmup_start`` / ``pose_loss_warmup_steps``). A pure function of the step, so a
-    resumed run ramps exactly as an uninterrupted one."""
+    (``train.pose_loss_warmup_start`` / ``pose_loss_warmup_steps``), times ``scale_before_drop``
+    (``train.pose_loss_scale_before_drop``) while the lr has not had its first drop (``lr_dropped``,
+    :meth:`LRSchedule.drops_passed`). A pure function of the step and the schedule, so a resumed run
+    ramps exactly as an uninterrupted one."""
     done = step + 1 - int(warmup_start)
     if done <= 0:
         return 0.0
-    return 1.0 if warmup_steps <= 0 else min(1.0, done / int(warmup_steps))
+    f = 1.0 if warmup_steps <= 0 else min(1.0, done / int(warmup_steps))
+    return f if lr_dropped else f * float(scale_before_drop)
 
 
 class LRSchedule:
@@ -231,19 +242,28 @@ class LRSchedule:
         """``budget_progress`` (fraction of a time budget spent, ``train.budget_schedule``): the
         schedule runs at the faster of the step count and the budget, so that a run stopped by
         its budget still reaches its drops (the drop epochs become fractions of the run)."""
-        progress = step / self.total_steps
-        if budget_progress is not None:
-            progress = max(progress, float(budget_progress))
+        progress = self._progress(step, budget_progress)
         if self.kind == "step":
-            # drops when epoch = step // steps_per_epoch reaches e, i.e. progress >= e / epochs
-            epochs = self.total_steps / self.steps_per_epoch
-            f = self.gamma ** sum(1 for e in self.drop_epochs if progress * epochs >= e - 1e-9)
+            f = self.gamma ** self.drops_passed(step, budget_progress)
         else:
             progress = min(progress, 1.0)
             f = self.min_lr_ratio + (1 - self.min_lr_ratio) * 0.5 * (1 + math.cos(math.pi * progress))
         if self.warmup_steps > 0 and step < self.warmup_steps:
             f *= (step + 1) / self.warmup_steps
         return f
+
+    def _progress(self, step: int, budget_progress: float | None) -> float:
+        progress = step / self.total_steps
+        return progress if budget_progress is None else max(progress, float(budget_progress))
+
+    def drops_passed(self, step: int, budget_progress: float | None = None) -> int:
+        """Number of lr drops before optimizer step ``step`` (always 0 for ``cosine``)."""
+        if self.kind != "step":
+            return 0
+        # drops when epoch = step // steps_per_epoch reaches e, i.e. progress >= e / epochs
+        epochs = self.total_steps / self.steps_per_epoch
+        progress = self._progress(step, budget_progress)
+        return sum(1 for e in self.drop_epochs if progress * epochs >= e - 1e-9)
 
     def apply(self, optimizer: torch.optim.Optimizer, step: int, budget_progress: float | None = None) -> None:
         f = self.factor(step, budget_progress)
@@ -536,6 +556,7 @@ class Trainer:
         self._evaluated_at = -1
         self.eval_seconds = self.eval_cpu_seconds = self.cpu_before = 0.0
         self._resume_rng: dict[str, Any] | None = None
+        self._lr_dropped = False  # set before every step from the schedule (pose_loss_scale_before_drop)
         self.schedule.apply(self.optimizer, 0)
 
     # ------------------------------------------------------------------ checkpoints
@@ -661,9 +682,10 @@ class Trainer:
 
     def _train_step(self, it: Iterable, epoch: int) -> tuple[dict[str, float], float | None]:
         self.model.train()
-        if hasattr(self.step_fn, "pose_weight"):  # 1.0 at every step when both warm-up knobs are 0
+        if hasattr(self.step_fn, "pose_weight"):  # 1.0 at every step with the paper's settings (knobs 0, 0, 1)
             self.step_fn.pose_weight = pose_loss_factor(self.global_step, self.s.pose_loss_warmup_steps,
-                                                        self.s.pose_loss_warmup_start)
+                                                        self.s.pose_loss_warmup_start,
+                                                        self.s.pose_loss_scale_before_drop, self._lr_dropped)
         sums: dict[str, float] = {}
         for micro in range(self.accum):
             batch = next(it)  # type: ignore[call-overload]
@@ -773,6 +795,7 @@ class Trainer:
                             break
                         budget_progress = spent if s.budget_schedule else None
                     self.schedule.apply(self.optimizer, self.global_step, budget_progress)
+                    self._lr_dropped = self.schedule.drops_passed(self.global_step, budget_progress) > 0
                     try:
                         losses, gn = self._train_step(it, epoch)
                     except RuntimeError as exc:  # torch.OutOfMemoryError is a RuntimeError
