@@ -242,11 +242,10 @@ class LRSchedule:
         """``budget_progress`` (fraction of a time budget spent, ``train.budget_schedule``): the
         schedule runs at the faster of the step count and the budget, so that a run stopped by
         its budget still reaches its drops (the drop epochs become fractions of the run)."""
-        progress = self._progress(step, budget_progress)
         if self.kind == "step":
             f = self.gamma ** self.drops_passed(step, budget_progress)
         else:
-            progress = min(progress, 1.0)
+            progress = min(self._progress(step, budget_progress), 1.0)
             f = self.min_lr_ratio + (1 - self.min_lr_ratio) * 0.5 * (1 + math.cos(math.pi * progress))
         if self.warmup_steps > 0 and step < self.warmup_steps:
             f *= (step + 1) / self.warmup_steps
