@@ -20,7 +20,7 @@ from __future__ import annotations
 import json
 import math
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable, Iterable, Iterator, Mapping, Sequence
 
@@ -149,17 +149,7 @@ class Predictor:
     params: dict
     categories: CategorySet
     device: torch.device
-    top_n: int = 100
-    score_threshold: float = 0.0
-    selection: str = "pairs"
-    nms_iou: float | None = None
-    nms_class_wise: bool = False
-
-    @property
-    def options(self) -> PostprocessOptions:
-        """The post-processing of :meth:`predict` (validated)."""
-        return PostprocessOptions(top_n=self.top_n, score_threshold=self.score_threshold, mode=self.selection,
-                                  nms_iou=self.nms_iou, nms_class_wise=self.nms_class_wise)
+    options: PostprocessOptions = field(default_factory=PostprocessOptions)  # the selection of :meth:`predict`
 
     @classmethod
     def from_checkpoint(
@@ -228,9 +218,7 @@ class Predictor:
                                                   mode=selection, nms_iou=nms_iou, nms_class_wise=nms_class_wise)
         except ValueError as err:
             raise ConfigError(str(err)) from None
-        return cls(model=model, params=params, categories=cats, device=dev, top_n=opts.top_n,
-                   score_threshold=opts.score_threshold, selection=opts.mode, nms_iou=opts.nms_iou,
-                   nms_class_wise=opts.nms_class_wise)
+        return cls(model=model, params=params, categories=cats, device=dev, options=opts)
 
     @property
     def input_size(self) -> tuple[int, int] | None:
@@ -331,7 +319,7 @@ def predict_images(
             results.append({"image": str(paths[i]), "width": img.shape[1], "height": img.shape[0],
                             "K": np.asarray(K).tolist(), "detections": detections_to_json(det, predictor.categories)})
             if viz_dir is not None and i < n_viz:
-                canvas = draw_detections(img, det, K, predictor.categories, min_score=predictor.score_threshold)
+                canvas = draw_detections(img, det, K, predictor.categories, min_score=predictor.options.score_threshold)
                 write_viz(viz_dir, f"{paths[i].stem}_pred.png", canvas)
         progress.update(len(idx))
     return results
@@ -473,11 +461,11 @@ def write_json_predictions(path: str | Path, results: list[dict[str, Any]], chec
     write_json_atomic(path, {
         "checkpoint": str(checkpoint),
         "categories": predictor.categories.name,
-        "top_n": predictor.top_n,
-        "score_threshold": predictor.score_threshold,
-        "selection": predictor.selection,
-        "nms_iou": predictor.nms_iou,
-        "nms_class_wise": predictor.nms_class_wise,
+        "top_n": predictor.options.top_n,
+        "score_threshold": predictor.options.score_threshold,
+        "selection": predictor.options.mode,
+        "nms_iou": predictor.options.nms_iou,
+        "nms_class_wise": predictor.options.nms_class_wise,
         "frames": "R, t: object -> OpenCV camera (x right, y down, z forward), metres; size: metric extents",
         "images": results,
     })

@@ -138,7 +138,7 @@ def test_selection_and_nms_come_from_params_or_flags(checkpoint, tmp_path):
 
     img, K = _image(4), parse_intrinsics("real")
     plain = Predictor.from_checkpoint(checkpoint, device="cpu", top_n=100)
-    assert (plain.selection, plain.nms_iou, plain.nms_class_wise) == ("pairs", None, False)  # params.yaml defaults
+    assert (plain.options.mode, plain.options.nms_iou, plain.options.nms_class_wise) == ("pairs", None, False)  # params.yaml defaults
     nms = Predictor.from_checkpoint(checkpoint, device="cpu", top_n=100, nms_iou=0.5)
     d_plain, d_nms = plain.predict([img], [K])[0], nms.predict([img], [K])[0]
     assert len(d_nms["scores"]) < len(d_plain["scores"]) == 100  # a random model's pairs share boxes

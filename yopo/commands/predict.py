@@ -73,10 +73,11 @@ def run(args: argparse.Namespace) -> int:
     predictor = P.Predictor.from_checkpoint(args.checkpoint, args.params, args.variant, args.device,
                                             args.top_n, threshold, args.categories, args.selection, args.nms_iou,
                                             args.nms_class_wise)
-    nms = "off" if predictor.nms_iou is None else (
-        f"{predictor.nms_iou}" + (" class-wise" if predictor.nms_class_wise else " class-agnostic"))
-    _log(f"predict: {args.checkpoint} on {predictor.device}, top_n={predictor.top_n}, "
-         f"score_threshold={predictor.score_threshold}, selection={predictor.selection}, nms={nms}, "
+    opts = predictor.options
+    nms = "off" if opts.nms_iou is None else (
+        f"{opts.nms_iou}" + (" class-wise" if opts.nms_class_wise else " class-agnostic"))
+    _log(f"predict: {args.checkpoint} on {predictor.device}, top_n={opts.top_n}, "
+         f"score_threshold={opts.score_threshold}, selection={opts.mode}, nms={nms}, "
          f"input size {predictor.input_size or 'native'}")
     if args.images:
         K = P.parse_intrinsics(args.intrinsics)
