@@ -118,7 +118,7 @@ def main(argv=None) -> int:
             if cuda:
                 torch.cuda.synchronize()
             t0, c0 = time.perf_counter(), time.process_time()
-            tr._train_step(it, 0)
+            tr._train_step(it, 0, lr_dropped=False)  # as the loop's first step
             if cuda:
                 torch.cuda.synchronize()
             if k:

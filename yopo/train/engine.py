@@ -555,7 +555,6 @@ class Trainer:
         self._evaluated_at = -1
         self.eval_seconds = self.eval_cpu_seconds = self.cpu_before = 0.0
         self._resume_rng: dict[str, Any] | None = None
-        self._lr_dropped = False  # set before every step from the schedule (pose_loss_scale_before_drop)
         self.schedule.apply(self.optimizer, 0)
 
     # ------------------------------------------------------------------ checkpoints
@@ -679,12 +678,13 @@ class Trainer:
                 f"{self.s.global_batch_size // (half * w) if self.s.global_batch_size % (half * w) == 0 else '?'} steps, "
                 "so the optimisation is unchanged; or lower train.input_size / use a smaller backbone.")
 
-    def _train_step(self, it: Iterable, epoch: int) -> tuple[dict[str, float], float | None]:
+    def _train_step(self, it: Iterable, epoch: int, lr_dropped: bool) -> tuple[dict[str, float], float | None]:
+        """One optimizer step; ``lr_dropped``: the schedule has had its first drop (pose_loss_scale_before_drop)."""
         self.model.train()
         if hasattr(self.step_fn, "pose_weight"):  # 1.0 at every step with the paper's settings (knobs 0, 0, 1)
             self.step_fn.pose_weight = pose_loss_factor(self.global_step, self.s.pose_loss_warmup_steps,
                                                         self.s.pose_loss_warmup_start,
-                                                        self.s.pose_loss_scale_before_drop, self._lr_dropped)
+                                                        self.s.pose_loss_scale_before_drop, lr_dropped)
         sums: dict[str, float] = {}
         for micro in range(self.accum):
             batch = next(it)  # type: ignore[call-overload]
@@ -794,9 +794,9 @@ class Trainer:
                             break
                         budget_progress = spent if s.budget_schedule else None
                     self.schedule.apply(self.optimizer, self.global_step, budget_progress)
-                    self._lr_dropped = self.schedule.drops_passed(self.global_step, budget_progress) > 0
+                    lr_dropped = self.schedule.drops_passed(self.global_step, budget_progress) > 0
                     try:
-                        losses, gn = self._train_step(it, epoch)
+                        losses, gn = self._train_step(it, epoch, lr_dropped)
                     except RuntimeError as exc:  # torch.OutOfMemoryError is a RuntimeError
                         if _is_oom(exc):
                             raise TrainingOOMError(self._oom_message()) from exc
