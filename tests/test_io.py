@@ -425,3 +425,21 @@ def test_iter_files_skips_temporaries(tmp_path):
     (tmp_path / "a" / "x.json").write_text("{}")
     (tmp_path / "a" / f".x.json.{yio._HOST_TAG}1.abcdefgh{yio.TEMP_MARKER}").write_text("{")
     assert list(yio.iter_files(tmp_path)) == [tmp_path / "a" / "x.json"]
+
+
+def test_expand_paths_keeps_files_filters_folders_and_names_bad_paths(tmp_path):
+    from yopo.io import expand_paths
+
+    (tmp_path / "sub").mkdir()
+    for name in ("b.npz", "a.npz", "skip.txt", "sub/c.npz"):
+        (tmp_path / name).write_bytes(b"")
+    keep = lambda q: q.suffix == ".npz"  # noqa: E731
+    flat = expand_paths([tmp_path], keep, recursive=False, empty="none", missing="gone")
+    assert [q.name for q in flat] == ["a.npz", "b.npz"]
+    deep = expand_paths([tmp_path, tmp_path / "skip.txt"], keep, recursive=True, empty="none", missing="gone")
+    assert [q.relative_to(tmp_path).as_posix() for q in deep] == ["a.npz", "b.npz", "sub/c.npz", "skip.txt"]
+    (tmp_path / "empty").mkdir()
+    with pytest.raises(DataError, match=r"empty: holds nothing"):
+        expand_paths([tmp_path / "empty"], keep, recursive=True, empty="holds nothing", missing="gone")
+    with pytest.raises(DataError, match=r"nope: gone"):
+        expand_paths([tmp_path / "nope"], keep, recursive=False, empty="none", missing="gone")

@@ -367,6 +367,31 @@ def _pid_alive(pid: int) -> bool:
     return True
 
 
+# --------------------------------------------------------------------------- input paths
+
+
+def expand_paths(paths: Iterable[str | os.PathLike], accept: Callable[[Path], bool], *, recursive: bool,
+                 empty: str, missing: str) -> list[Path]:
+    """Command-line inputs as files: a file is kept as given; a folder becomes its files that
+    ``accept`` keeps (sorted; with ``recursive``, those of every subfolder too).
+
+    A folder with no such file raises :class:`DataError` ``"<folder>: <empty>"``; a path that is
+    neither raises ``"<path>: <missing>"``.
+    """
+    out: list[Path] = []
+    for p in map(Path, paths):
+        if p.is_dir():
+            found = sorted(q for q in (p.rglob("*") if recursive else p.iterdir()) if q.is_file() and accept(q))
+            if not found:
+                raise DataError(f"{p}: {empty}")
+            out.extend(found)
+        elif p.is_file():
+            out.append(p)
+        else:
+            raise DataError(f"{p}: {missing}")
+    return out
+
+
 # --------------------------------------------------------------------------- JSON
 
 

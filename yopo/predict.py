@@ -29,7 +29,7 @@ import numpy as np
 import torch
 
 from .categories import CAMERA_INTRINSICS, CATEGORY_SETS, HOUSECAT, NOCS, REAL_INTRINSICS, CategorySet, intrinsics_matrix
-from .io import ConfigError, DataError, safe_torch_load, write_json_atomic
+from .io import ConfigError, DataError, expand_paths, safe_torch_load, write_json_atomic
 from .postprocess import PostprocessOptions
 
 __all__ = [
@@ -96,18 +96,9 @@ def parse_intrinsics(spec: str) -> np.ndarray:
 
 def list_images(paths: Iterable[str | Path]) -> list[Path]:
     """Image files of ``paths`` (folders are searched for image suffixes, sorted); errors name the path."""
-    out: list[Path] = []
-    for p in map(Path, paths):
-        if p.is_dir():
-            found = sorted(q for q in p.iterdir() if q.suffix.lower() in IMAGE_SUFFIXES)
-            if not found:
-                raise DataError(f"{p}: folder holds no images ({', '.join(IMAGE_SUFFIXES)})")
-            out.extend(found)
-        elif p.is_file():
-            out.append(p)
-        else:
-            raise DataError(f"{p}: no such image file or folder")
-    return out
+    return expand_paths(paths, lambda q: q.suffix.lower() in IMAGE_SUFFIXES, recursive=False,
+                        empty=f"folder holds no images ({', '.join(IMAGE_SUFFIXES)})",
+                        missing="no such image file or folder")
 
 
 def read_rgb(path: str | Path) -> np.ndarray:

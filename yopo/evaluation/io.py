@@ -53,7 +53,7 @@ from typing import Any, Iterable, Mapping, Sequence
 import numpy as np
 
 from ..categories import CATEGORY_SETS, NOCS, CategorySet
-from ..io import DataError, atomic_write, safe_load_pickle
+from ..io import DataError, atomic_write, expand_paths, safe_load_pickle
 
 FORMAT_NAME = "yopo-predictions"
 FORMAT_VERSION = 1
@@ -345,20 +345,9 @@ def read_result_pickle(path: str | os.PathLike, convention: str = "auto",
 
 def result_files(paths: Iterable[str | os.PathLike]) -> list[Path]:
     """Expand files and folders (recursively: ``*.npz`` and ``*.pkl``, sorted) into a file list."""
-    files: list[Path] = []
-    for p in paths:
-        p = Path(p)
-        if p.is_dir():
-            found = sorted(q for q in p.rglob("*") if q.suffix in (".npz", ".pkl") and q.is_file()
-                           and q.name != "mAP_Acc.pkl")
-            if not found:
-                raise DataError(f"{p}: folder contains no .npz or .pkl result files")
-            files.extend(found)
-        elif p.is_file():
-            files.append(p)
-        else:
-            raise DataError(f"{p}: file not found")
-    return files
+    # mAP_Acc.pkl: the metrics file the NOCS reference code writes next to its result files
+    return expand_paths(paths, lambda q: q.suffix in (".npz", ".pkl") and q.name != "mAP_Acc.pkl", recursive=True,
+                        empty="folder contains no .npz or .pkl result files", missing="file not found")
 
 
 def load_results(paths: Iterable[str | os.PathLike], convention: str = "auto",
