@@ -431,7 +431,7 @@ def test_expand_paths_keeps_files_filters_folders_and_names_bad_paths(tmp_path):
     from yopo.io import expand_paths
 
     (tmp_path / "sub").mkdir()
-    for name in ("b.npz", "a.npz", "skip.txt", "sub/c.npz"):
+    for name in ("b.npz", "a.npz", "skip.txt", "sub/c.npz", f".d.npz.{yio._HOST_TAG}1.abcdefgh{yio.TEMP_MARKER}.npz"):
         (tmp_path / name).write_bytes(b"")
     keep = lambda q: q.suffix == ".npz"  # noqa: E731
     flat = expand_paths([tmp_path], keep, recursive=False, empty="none", missing="gone")

@@ -375,13 +375,14 @@ def expand_paths(paths: Iterable[str | os.PathLike], accept: Callable[[Path], bo
     """Command-line inputs as files: a file is kept as given; a folder becomes its files that
     ``accept`` keeps (sorted; with ``recursive``, those of every subfolder too).
 
-    A folder with no such file raises :class:`DataError` ``"<folder>: <empty>"``; a path that is
-    neither raises ``"<path>: <missing>"``.
+    Temporaries of files still being written are skipped (:func:`iter_files`). A folder with no
+    such file raises :class:`DataError` ``"<folder>: <empty>"``; a path that is neither raises
+    ``"<path>: <missing>"``.
     """
     out: list[Path] = []
     for p in map(Path, paths):
         if p.is_dir():
-            found = sorted(q for q in (p.rglob("*") if recursive else p.iterdir()) if q.is_file() and accept(q))
+            found = [q for q in iter_files(p, recursive=recursive) if accept(q)]
             if not found:
                 raise DataError(f"{p}: {empty}")
             out.extend(found)
@@ -1080,6 +1081,9 @@ def _replace_with(target: Path, make: Callable[[str], None]) -> None:
         raise
 
 
-def iter_files(root: str | os.PathLike, pattern: str = "*") -> Iterable[Path]:
-    """Files under ``root`` matching ``pattern``, sorted, skipping this module's temporaries."""
-    return sorted(p for p in Path(root).rglob(pattern) if p.is_file() and not is_temp_name(p.name))
+def iter_files(root: str | os.PathLike, pattern: str = "*", recursive: bool = True) -> Iterable[Path]:
+    """Files under ``root`` (or, without ``recursive``, directly in it) matching ``pattern``, sorted,
+    skipping this module's temporaries."""
+    root = Path(root)
+    found = root.rglob(pattern) if recursive else root.glob(pattern)
+    return sorted(p for p in found if p.is_file() and not is_temp_name(p.name))
