@@ -11,7 +11,11 @@ checkpoint's recorded params), scores it under ``--protocol``, then prints
    centre error in px of the network input, rotation error in degrees with the NOCS symmetry
    rule, relative size error);
 3. the **oracle table** (:func:`~yopo.evaluation.diagnostics.substitute_ground_truth`): the
-   metrics again with one or more predicted components replaced by the overlapping GT's.
+   metrics again with one or more predicted components replaced by the overlapping GT's;
+4. the **depth error sources** (:func:`~yopo.evaluation.diagnostics.depth_error_sources`,
+   :func:`~yopo.evaluation.diagnostics.class_mean_size_depth`): how much of the relative depth
+   error the 2D box-scale and size errors explain, against the depth that apparent size gives
+   with only the class-mean size.
 
     OMP_NUM_THREADS=2 python benchmarks/bench_error_analysis.py \\
         --checkpoint results/runs/synthetic/tiny/base/rft/model.pt --index results/index/synthetic_real_test
@@ -46,7 +50,13 @@ def analyse(records: list[dict], categories, protocol: str, focal_px: float | No
     import numpy as np
 
     from yopo.evaluation import evaluate
-    from yopo.evaluation.diagnostics import error_breakdown, pose_errors_of_detections, substitute_ground_truth
+    from yopo.evaluation.diagnostics import (
+        class_mean_size_depth,
+        depth_error_sources,
+        error_breakdown,
+        pose_errors_of_detections,
+        substitute_ground_truth,
+    )
 
     def scores(recs):
         m = evaluate(recs, protocol)["mean"]
@@ -70,6 +80,7 @@ def analyse(records: list[dict], categories, protocol: str, focal_px: float | No
                         "uv": _median(errs["uv"]), "rot_deg": _median(errs["rot_deg"]),
                         "size_rel": _median(errs["size_rel"]), "per_class": per_class},
         "oracle": {"+gt " + ",".join(c): scores(substitute_ground_truth(records, c, oracle_min_iou)) for c in ORACLES},
+        "depth_sources": {"detections": depth_error_sources(errs), "class_mean_size": class_mean_size_depth(records)},
     }
 
 
@@ -93,6 +104,16 @@ def format_report(rep: dict) -> str:
     lines += [f"| {c} | {v['n']} | {f(v['z_abs_cm'])} | {f(v['z_signed_cm'])} | {f(v['uv'])} | {f(v['rot_deg'], 0)} | "
               f"{f(v['size_rel'], 3)} |" for c, v in p["per_class"].items()]
     lines += [f"| all | {p['found']} | {f(p['z_abs_cm'])} | | {f(p['uv'])} | {f(p['rot_deg'], 0)} | {f(p['size_rel'], 3)} |"]
+    d, c = rep["depth_sources"]["detections"], rep["depth_sources"]["class_mean_size"]
+    pct = lambda v: "-" if v is None else f"{100 * v:.1f} %"  # noqa: E731
+    lines += ["", "depth error sources (the same detections; medians of absolute values):", "",
+              f"- relative depth error {pct(d['rel_z'])}, 2D box-scale error {pct(d['box_scale'])}, "
+              f"size-scale error {pct(d['size_scale'])}",
+              f"- variance of the relative depth error explained by the box-scale error: {pct(d['r2_box'])}; "
+              f"by box and size together: {pct(d['r2_box_size'])}",
+              f"- depth within {100 * d['threshold_m']:g} cm: {pct(d['within'])} of the found GTs; "
+              f"apparent size read exactly with the class-mean size: {pct(c['within'])} of all {c['n']} GTs "
+              f"(median error {f(None if c['median_m'] is None else 100 * c['median_m'])} cm)"]
     return "\n".join(lines)
 
 

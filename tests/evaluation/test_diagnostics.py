@@ -9,6 +9,8 @@ from eval_builders import record, roty, rotz
 from yopo.evaluation import evaluate
 from yopo.evaluation.diagnostics import (
     box_iou_2d,
+    class_mean_size_depth,
+    depth_error_sources,
     error_breakdown,
     label_detections,
     pose_errors_of_detections,
@@ -108,3 +110,40 @@ def test_pose_errors_use_the_symmetry_rule_and_the_best_scored_detection():
     assert np.allclose(e["z"], [0.1, -0.05])
     assert np.allclose(e["uv"], [0.0, 100 * abs(0.3 / 0.95 - 0.3)])
     assert np.allclose(e["size_rel"], [0.0, 0.2 / 3])
+    assert np.allclose(e["z_gt"], [1.0, 1.0]) and np.allclose(e["box_scale"], [0.0, 0.0])
+    assert np.allclose(e["size_scale"], [0.0, np.linalg.norm([0.12, 0.2, 0.1]) / np.linalg.norm(SIZE) - 1])
+
+
+def test_depth_that_follows_the_box_is_fully_explained_by_the_box_error():
+    # four cans (4) at 1 m whose predicted boxes are k x the GT's side and whose depth is 1 / k:
+    # apparent size read exactly
+    ks = (0.8, 0.9, 1.1, 1.25)
+    gt = [(4, I3, (0.3 * i, 0, 1.0), SIZE) for i in range(4)]
+    pred = [(4, 0.9, I3, (0.3 * i / k, 0, 1.0 / k), SIZE) for i, k in enumerate(ks)]
+    gt_boxes = [[40 * i, 0, 40 * i + 20, 20] for i in range(4)]
+    pred_boxes = [[40 * i, 0, 40 * i + 20 * k, 20 * k] for i, k in enumerate(ks)]  # 2D IoU k^2 or 1/k^2 >= 0.5
+    e = pose_errors_of_detections([with_boxes(record(gt, pred), pred_boxes, gt_boxes)])
+    assert np.allclose(e["box_scale"], np.array(ks) - 1) and np.allclose(e["size_scale"], 0)
+    d = depth_error_sources(e)
+    assert d["n"] == 4 and d["r2_box"] == pytest.approx(1.0, abs=0.02)  # 1/k - 1 is almost linear in k - 1
+    assert d["rel_z"] == pytest.approx(np.median(np.abs(1 / np.array(ks) - 1)))
+    assert d["box_scale"] == pytest.approx(0.15) and d["size_scale"] == pytest.approx(0)
+    assert d["within"] == pytest.approx(0.25)  # |1/k - 1| < 0.1 m only for k = 1.1 (0.091)
+    # the same depth errors with exact boxes: the box explains none of it
+    e2 = pose_errors_of_detections([with_boxes(record(gt, pred), gt_boxes, gt_boxes)])
+    assert depth_error_sources(e2)["r2_box"] == pytest.approx(0.0, abs=1e-9)
+    assert depth_error_sources({k: np.zeros(0) for k in ("z", "z_gt", "box_scale", "size_scale")})["n"] == 0
+
+
+def test_class_mean_size_depth_worked_case():
+    # two bottles of diagonal 0.2 and 0.3 (class mean 0.25), one can alone (its own mean: exact)
+    size = lambda d: (d, 0, 0)  # noqa: E731  (diagonal = d)
+    near = record([(1, I3, (0, 0, 0.2), size(0.2)), (1, I3, (0, 0, 0.2), size(0.3)),
+                   (4, I3, (0, 0, 2.0), size(0.1))], [])
+    c = class_mean_size_depth([near])
+    # z s_c / s - z: 0.2 x (0.25 / 0.2 - 1) = 0.05, 0.2 x (0.25 / 0.3 - 1) = -0.033, can 0
+    assert c["n"] == 3 and c["within"] == pytest.approx(1.0) and c["median_m"] == pytest.approx(0.2 / 6)
+    far = record([(1, I3, (0, 0, 1.0), size(0.2)), (1, I3, (0, 0, 1.0), size(0.3))], [])
+    c = class_mean_size_depth([far])  # 0.25 and -0.167 m
+    assert c["within"] == pytest.approx(0.0) and c["median_m"] == pytest.approx((0.25 + 1 / 6) / 2)
+    assert class_mean_size_depth([])["n"] == 0

@@ -227,6 +227,8 @@ def test_error_analysis_benchmark_reports_every_table_on_an_index(checkpoint, te
     for row in rep["breakdown"]["top"]:
         assert sum(row[k] for k in ERROR_KINDS) == row["k"] <= rep["breakdown"]["n_pred"]
     assert len(rep["oracle"]) == len(bench.ORACLES) and "+gt z,uv,rot,size" in rep["oracle"]
+    depth = rep["depth_sources"]
+    assert depth["detections"]["n"] == rep["pose_errors"]["found"] and depth["class_mean_size"]["n"] == n_gt
     # with NMS the duplicates of the same predictions are gone (a random model: many pairs share a box)
     assert bench.main(["--checkpoint", str(checkpoint), "--index", str(test_index), "--json", str(out),
                        "--nms-iou", "0.5"]) == 0
@@ -234,3 +236,4 @@ def test_error_analysis_benchmark_reports_every_table_on_an_index(checkpoint, te
     assert with_nms["n_pred"] < rep["breakdown"]["n_pred"]
     printed = capsys.readouterr().out
     assert "| model |" in printed and "| top K |" in printed and "false positives" in printed
+    assert "depth error sources" in printed and "class-mean size" in printed

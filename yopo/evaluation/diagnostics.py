@@ -18,6 +18,12 @@ Two questions a user asks when a model scores low, answered on evaluation record
   :func:`pose_errors_of_detections` gives the raw errors (depth in metres, centre in pixels,
   rotation in degrees by the protocol's symmetry rule, relative size error) of each GT's best
   detection.
+* **Where does the depth error come from?** A monocular network can read depth from the
+  apparent size of an object and a belief about its metric size. :func:`depth_error_sources`
+  measures how much of the relative depth error of those detections a linear fit on their 2D
+  box-scale error (and their size error) explains, and :func:`class_mean_size_depth` the depth
+  that a perfect reader of apparent size would get with only the class-mean size: the
+  monocular ambiguity of unseen instances.
 
 Both are measurements, not metrics of the paper: they use 2D overlaps (so they separate
 detection from pose) and never change how :func:`~yopo.evaluation.evaluate` scores.
@@ -35,7 +41,7 @@ from ..geometry.boxes import box_iou
 from .nocs_metrics import Protocol, get_protocol, pose_errors
 
 __all__ = ["ERROR_KINDS", "POSE_COMPONENTS", "box_iou_2d", "label_detections", "error_breakdown",
-           "substitute_ground_truth", "pose_errors_of_detections"]
+           "substitute_ground_truth", "pose_errors_of_detections", "depth_error_sources", "class_mean_size_depth"]
 
 ERROR_KINDS = ("tp", "dup", "wrong_class", "loc", "background")
 POSE_COMPONENTS = ("z", "uv", "rot", "size")
@@ -172,11 +178,13 @@ def pose_errors_of_detections(records: Sequence[Mapping[str, Any]], protocol: st
     ``uv`` (image-plane centre error: normalised camera coordinates, times ``focal_px`` when
     given), ``rot_deg`` (the protocol's rotation error,
     :func:`yopo.evaluation.nocs_metrics.pose_errors`: the y-axis angle for symmetric instances),
-    ``size_rel`` (mean |pred / GT - 1| over the three extents); and ``found`` / ``n_gt`` counts.
+    ``size_rel`` (mean |pred / GT - 1| over the three extents); ``z_gt`` (GT depth, m),
+    ``box_scale`` (signed sqrt(pred / GT 2D box area) - 1) and ``size_scale`` (signed
+    ||pred size|| / ||GT size|| - 1); and ``found`` / ``n_gt`` counts.
     """
     proto = get_protocol(protocol)
     keys = ("class_id", "symmetric", "pred_R", "pred_t", "pred_size", "gt_R", "gt_t", "gt_size")
-    acc: dict[str, list] = {k: [] for k in keys}  # one entry per found GT
+    acc: dict[str, list] = {k: [] for k in keys + ("box_scale",)}  # one entry per found GT
     n_gt = 0
     for rec in records:
         pred_boxes, gt_boxes = _boxes(rec)
@@ -196,6 +204,7 @@ def pose_errors_of_detections(records: Sequence[Mapping[str, Any]], protocol: st
             i = int(np.flatnonzero(ok)[np.argmax(scores[ok])])
             acc["class_id"].append(int(gcls[j]))
             acc["symmetric"].append(bool(sym[j]))
+            acc["box_scale"].append(float(np.sqrt(_area(pred_boxes[i]) / max(_area(gt_boxes[j]), 1e-12))) - 1.0)
             for key in ("R", "t", "size"):
                 acc[f"pred_{key}"].append(np.asarray(rec[f"pred_{key}"][i], dtype=np.float64))
                 acc[f"gt_{key}"].append(np.asarray(rec[f"gt_{key}"][j], dtype=np.float64))
@@ -207,5 +216,66 @@ def pose_errors_of_detections(records: Sequence[Mapping[str, Any]], protocol: st
         "class_id": np.array(acc["class_id"], dtype=np.int64), "z": pt[:, 2] - gt[:, 2],
         "uv": np.linalg.norm(pt[:, :2] / pt[:, 2:3] - gt[:, :2] / gt[:, 2:3], axis=1) * (focal_px or 1.0),
         "rot_deg": rot, "size_rel": np.mean(np.abs(v["pred_size"] / v["gt_size"] - 1.0), axis=1),
+        "z_gt": gt[:, 2], "box_scale": np.array(acc["box_scale"], dtype=np.float64),
+        "size_scale": np.linalg.norm(v["pred_size"], axis=1) / np.linalg.norm(v["gt_size"], axis=1) - 1.0,
         "found": np.asarray(len(acc["class_id"])), "n_gt": np.asarray(n_gt),
     }
+
+
+def _area(box: np.ndarray) -> float:
+    return float(max(box[2] - box[0], 0.0) * max(box[3] - box[1], 0.0))
+
+
+def _r2(y: np.ndarray, *xs: np.ndarray) -> float | None:
+    """Fraction of the variance of ``y`` explained by a least-squares fit on ``xs`` and a constant."""
+    if len(y) <= len(xs) + 1 or float(np.var(y)) == 0.0:
+        return None
+    X = np.stack([*xs, np.ones_like(y)], axis=1)
+    coef, *_ = np.linalg.lstsq(X, y, rcond=None)
+    return float(1.0 - np.var(y - X @ coef) / np.var(y))
+
+
+def depth_error_sources(errs: Mapping[str, np.ndarray], threshold_m: float = 0.10) -> dict[str, Any]:
+    """How far the depth error of :func:`pose_errors_of_detections`' detections follows their 2D box.
+
+    A depth read from apparent size makes the relative depth error about minus the relative
+    box-scale error; a depth read with a wrong belief of metric size follows the size error.
+    Returns medians of |relative depth error| (``rel_z``), |``box_scale``| and |``size_scale``|;
+    ``r2_box`` / ``r2_box_size``: the variance of the relative depth error explained by a linear
+    fit on the box-scale error (and the size-scale error); ``within``: the fraction of the
+    detections with |depth error| < ``threshold_m``. None where there are too few detections.
+    """
+    n = len(errs["z"])
+    if n == 0:
+        return {"n": 0, "rel_z": None, "box_scale": None, "size_scale": None, "r2_box": None,
+                "r2_box_size": None, "within": None, "threshold_m": threshold_m}
+    rel_z = np.asarray(errs["z"], dtype=np.float64) / np.asarray(errs["z_gt"], dtype=np.float64)
+    box, size = np.asarray(errs["box_scale"], dtype=np.float64), np.asarray(errs["size_scale"], dtype=np.float64)
+    return {"n": n, "rel_z": float(np.median(np.abs(rel_z))), "box_scale": float(np.median(np.abs(box))),
+            "size_scale": float(np.median(np.abs(size))), "r2_box": _r2(rel_z, box),
+            "r2_box_size": _r2(rel_z, box, size),
+            "within": float(np.mean(np.abs(errs["z"]) < threshold_m)), "threshold_m": threshold_m}
+
+
+def class_mean_size_depth(records: Sequence[Mapping[str, Any]], threshold_m: float = 0.10) -> dict[str, Any]:
+    """The depth error of a perfect reader of apparent size that knows only the class-mean size.
+
+    Apparent size fixes size / depth, so with the mean size s_c of the class (over these records'
+    GTs) in place of the instance's s, the depth read is z s_c / s (s = ||size||). Returns the
+    median |error| (m) and the fraction within ``threshold_m`` over every GT: the ceiling of a depth
+    that comes from apparent size alone on instances not seen in training.
+    """
+    cls, z, s = [], [], []
+    for rec in records:
+        for c, t, size in zip(np.asarray(rec["gt_class_ids"]).reshape(-1), np.asarray(rec["gt_t"]).reshape(-1, 3),
+                              np.asarray(rec["gt_size"]).reshape(-1, 3)):
+            cls.append(int(c))
+            z.append(float(t[2]))
+            s.append(float(np.linalg.norm(size)))
+    if not cls:
+        return {"n": 0, "median_m": None, "within": None, "threshold_m": threshold_m}
+    cls_a, z_a, s_a = np.array(cls), np.array(z), np.array(s)
+    mean = {c: float(s_a[cls_a == c].mean()) for c in set(cls)}
+    err = z_a * (np.array([mean[c] for c in cls]) / s_a - 1.0)
+    return {"n": len(cls), "median_m": float(np.median(np.abs(err))),
+            "within": float(np.mean(np.abs(err) < threshold_m)), "threshold_m": threshold_m}
