@@ -1,6 +1,6 @@
 """Error analysis of a detector's predictions: what keeps its mAP low.
 
-Two questions a user asks when a model scores low, answered on evaluation records that carry
+Three questions a user asks when a model scores low, answered on evaluation records that carry
 2D boxes (``pred_boxes`` and ``gt_boxes``, xyxy pixels, as
 :func:`yopo.postprocess.to_prediction_records` writes them when the targets have boxes):
 
@@ -25,7 +25,7 @@ Two questions a user asks when a model scores low, answered on evaluation record
   that a perfect reader of apparent size would get with only the class-mean size: the
   monocular ambiguity of unseen instances.
 
-Both are measurements, not metrics of the paper: they use 2D overlaps (so they separate
+All are measurements, not metrics of the paper: they use 2D overlaps (so they separate
 detection from pose) and never change how :func:`~yopo.evaluation.evaluate` scores.
 """
 
@@ -262,8 +262,9 @@ def class_mean_size_depth(records: Sequence[Mapping[str, Any]], threshold_m: flo
 
     Apparent size fixes size / depth, so with the mean size s_c of the class (over these records'
     GTs) in place of the instance's s, the depth read is z s_c / s (s = ||size||). Returns the
-    median |error| (m) and the fraction within ``threshold_m`` over every GT: the ceiling of a depth
-    that comes from apparent size alone on instances not seen in training.
+    median |error| (m) and the fraction within ``threshold_m`` over every GT: what a depth from
+    apparent size alone would still miss on instances not seen in training (a network may do
+    better where shape tells it the instance's size).
     """
     cls, z, s = [], [], []
     for rec in records:
