@@ -108,7 +108,7 @@ train:
   epochs: 12
   lr: 1.0e-4
   lr_backbone: 1.0e-5
-  weight_decay: 1.0e-4
+  weight_decay: 1.0e-4        # AdamW (decoupled): w *= 1 - lr x wd, which rounds to 1 in float32 while lr x wd < ~3e-8
   clip_max_norm: 0.1
   optimizer_impl: auto        # AdamW kernel: auto (fused where torch has it: CPU, CUDA) | fused | foreach | for_loop;
                               # the same update with different rounding (fused on CPU: optimizer step 18 -> 2.5 ms, tiny step -10 %)
