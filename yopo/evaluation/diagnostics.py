@@ -37,7 +37,7 @@ from typing import Any, Iterable, Mapping, Sequence
 import numpy as np
 import torch
 
-from ..geometry.boxes import box_iou
+from ..geometry.boxes import box_area, box_iou
 from .nocs_metrics import Protocol, get_protocol, pose_errors
 
 __all__ = ["ERROR_KINDS", "POSE_COMPONENTS", "box_iou_2d", "label_detections", "error_breakdown",
@@ -195,6 +195,7 @@ def pose_errors_of_detections(records: Sequence[Mapping[str, Any]], protocol: st
         pcls = np.asarray(rec["pred_class_ids"]).reshape(-1)
         scores = np.asarray(rec["pred_scores"], dtype=np.float64).reshape(-1)
         iou = box_iou_2d(pred_boxes, gt_boxes)
+        pred_area, gt_area = (box_area(torch.as_tensor(b)).numpy() for b in (pred_boxes, gt_boxes))
         handle = np.asarray(rec.get("gt_handle_visibility", np.ones(len(gcls)))).reshape(-1)
         sym = proto.categories.symmetric_mask(gcls, handle if proto.use_handle_visibility else None)
         for j in range(len(gcls)):
@@ -204,7 +205,8 @@ def pose_errors_of_detections(records: Sequence[Mapping[str, Any]], protocol: st
             i = int(np.flatnonzero(ok)[np.argmax(scores[ok])])
             acc["class_id"].append(int(gcls[j]))
             acc["symmetric"].append(bool(sym[j]))
-            acc["box_scale"].append(float(np.sqrt(_area(pred_boxes[i]) / max(_area(gt_boxes[j]), 1e-12))) - 1.0)
+            # a pair matched at IoU >= threshold has positive areas (box_iou gives inverted boxes no overlap)
+            acc["box_scale"].append(float(np.sqrt(pred_area[i] / max(gt_area[j], 1e-12))) - 1.0)
             for key in ("R", "t", "size"):
                 acc[f"pred_{key}"].append(np.asarray(rec[f"pred_{key}"][i], dtype=np.float64))
                 acc[f"gt_{key}"].append(np.asarray(rec[f"gt_{key}"][j], dtype=np.float64))
@@ -220,10 +222,6 @@ def pose_errors_of_detections(records: Sequence[Mapping[str, Any]], protocol: st
         "size_scale": np.linalg.norm(v["pred_size"], axis=1) / np.linalg.norm(v["gt_size"], axis=1) - 1.0,
         "found": np.asarray(len(acc["class_id"])), "n_gt": np.asarray(n_gt),
     }
-
-
-def _area(box: np.ndarray) -> float:
-    return float(max(box[2] - box[0], 0.0) * max(box[3] - box[1], 0.0))
 
 
 def _r2(y: np.ndarray, *xs: np.ndarray) -> float | None:
