@@ -227,6 +227,10 @@ variants:
               warmup_steps: 50, epochs: 12, lr_drop_epochs: [10], max_minutes: 18, budget_schedule: true,
               pose_loss_warmup_start: 1000, pose_loss_warmup_steps: 1000, pose_loss_scale_before_drop: 0.5,
               checkpoint_every_steps: 100, log_every_steps: 10, eval_every_epochs: 10}
+      # load in the training process: on 2 cores, loader workers take CPU from the 2 compute threads (about
+      # 1.2x the steps per minute without them, benchmarks/bench_loader_contention.py); the batches are the
+      # same either way (per-sample seeded augmentation), so only the speed changes
+      data: {loader: {num_workers: 0}}
   swinl:
     description: Swin-L backbone (workflow backbone wildcard swinl; paper's YOPO Swin-L)
     overrides:

@@ -239,6 +239,17 @@ def test_accumulation_equals_the_big_batch(tmp_path):
     assert torch.allclose(flat_params(a.raw_model), flat_params(b.raw_model), atol=1e-6)
 
 
+def test_loader_workers_change_nothing_but_speed(tmp_path):
+    # tiny loads in the training process (num_workers 0) and the paper's configs in workers: both
+    # must train on the same batches (per-sample seeded augmentation), so the parameters are equal
+    runs = []
+    for workers in (0, 2):  # each trainer seeds the global RNGs when built: build, then fit, one at a time
+        tr = make_trainer(tmp_path / f"w{workers}", toy_settings(num_workers=workers), stream=io.StringIO())
+        tr.fit()
+        runs.append(flat_params(tr.raw_model))
+    assert torch.equal(*runs)
+
+
 def test_time_budget_stops_with_evaluation(tmp_path):
     class Slow(ToyStep):
         def __call__(self, model, batch):
@@ -276,6 +287,7 @@ def test_settings_from_params_and_tiny_variant():
     tiny = load_params(variant="tiny")
     st = settings_from_params(tiny)
     assert tiny["train"]["input_size"] == [320, 240] and st.max_minutes is not None and st.max_minutes <= 20
+    assert st.num_workers == 0 and s.num_workers == 2  # 2 CPU cores: no loader workers beside the compute threads
 
 
 def test_plain_lines_and_tqdm(tmp_path):
