@@ -36,6 +36,15 @@ def _worker_init(_: int) -> None:
     torch.set_num_threads(1)
 
 
+def make_train_index(folder: str | Path, images: int, prepare_params: dict) -> Path:
+    """Generate ``images`` REAL-like synthetic train images under ``folder`` and prepare their index."""
+    root = Path(folder) / "synthetic_real"
+    generate_dataset(root, "real", "train", images, seed=0)
+    index = Path(folder) / "index"
+    prepare_nocs("synthetic_real", "train", root, index, prepare_params, progress=False)
+    return index
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--images", type=int, default=64)
@@ -55,10 +64,7 @@ def main() -> int:
         t0 = time.perf_counter()
         index = args.index
         if index is None:
-            root = Path(tmp) / "synthetic_real"
-            generate_dataset(root, "real", "train", args.images, seed=0)
-            index = Path(tmp) / "index"
-            prepare_nocs("synthetic_real", "train", root, index, params["data"]["prepare"], progress=False)
+            index = make_train_index(tmp, args.images, params["data"]["prepare"])
         setup = time.perf_counter() - t0
         print(f"setup {setup:.1f} s", file=sys.stderr)
         ds = YopoDataset([index], params, train=True)

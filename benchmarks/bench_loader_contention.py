@@ -32,6 +32,7 @@ from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
+sys.path.insert(0, str(REPO / "benchmarks"))
 
 
 def one_run(train_index: list[str], workers: int, seconds: float, variant: str, threads: int,
@@ -56,7 +57,9 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--train-index", nargs="+", default=None, metavar="DIR",
                     help="prepared train index folder(s); default: generate --images REAL-like images")
-    ap.add_argument("--images", type=int, default=300, help="images to generate without --train-index (150 steps per epoch at batch 2: the loader is rebuilt each epoch, as in training)")
+    ap.add_argument("--images", type=int, default=300,
+                    help="images to generate without --train-index (150 steps per epoch at batch 2: "
+                         "the loader is rebuilt each epoch, as in training)")
     ap.add_argument("--workers", type=int, nargs="+", default=[2, 0], help="num_workers settings to compare")
     ap.add_argument("--seconds", type=float, default=45.0, help="training seconds per run")
     ap.add_argument("--rounds", type=int, default=3)
@@ -68,16 +71,12 @@ def main() -> int:
     with tempfile.TemporaryDirectory(prefix="yopo_bench_contention_") as tmp:
         index = args.train_index
         if index is None:
+            from bench_loader import make_train_index  # the same generated index as the loader benchmark
+
             from yopo.config import load_params
-            from yopo.data.nocs import prepare_nocs
-            from yopo.data.synthetic import generate_dataset
 
             params = load_params(str(REPO / "params.yaml"))
-            root = Path(tmp) / "synthetic_real"
-            generate_dataset(root, "real", "train", args.images, seed=0)
-            prepare_nocs("synthetic_real", "train", root, Path(tmp) / "index", params["data"]["prepare"],
-                         progress=False)
-            index = [str(Path(tmp) / "index")]
+            index = [str(make_train_index(tmp, args.images, params["data"]["prepare"]))]
         runs = []
         for r in range(args.rounds):
             for w in args.workers:
