@@ -20,6 +20,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
+import cv2  # noqa: E402
 import torch  # noqa: E402
 from torch.utils.data import DataLoader  # noqa: E402
 
@@ -30,9 +31,6 @@ from yopo.data.synthetic import generate_dataset  # noqa: E402
 
 
 def _worker_init(_: int) -> None:
-    import cv2
-
-    cv2.setNumThreads(1)
     torch.set_num_threads(1)
 
 
@@ -56,6 +54,10 @@ def main() -> int:
                     help="train.augment.exact_cut_boxes=false (no mask decode for objects cut by the border)")
     ap.add_argument("--index", default=None, help="use this prepared train index instead of generating one")
     args = ap.parse_args()
+    # One OpenCV thread per process, set here, before any OpenCV call: forked workers inherit it.
+    # Setting it in a worker instead deadlocks that worker once the parent has started OpenCV's
+    # thread pool (the synthetic generation below does).
+    cv2.setNumThreads(1)
     params = load_params()
     params["train"]["input_size"] = args.input_size
     if args.clip_cut_boxes:
