@@ -290,3 +290,40 @@ def read_eval_table(run_dir: str | Path) -> list[dict[str, Any]]:
 def read_summary(run_dir: str | Path) -> dict[str, Any]:
     """``<run>/metrics.json``."""
     return read_json(Path(run_dir) / "metrics.json")
+
+
+def read_train_table(run_dir: str | Path) -> list[dict[str, Any]]:
+    """The rows of ``<run>/metrics/train.tsv`` with numbers parsed (empty list if absent)."""
+    path = Path(run_dir) / "metrics" / "train.tsv"
+    if not path.is_file():
+        return []
+    with open(path, encoding="utf-8", newline="") as fh:
+        return [{k: _num(v) for k, v in r.items()} for r in csv.DictReader(fh, delimiter="\t")]
+
+
+def means_by_images_seen(rows: Sequence[Mapping[str, Any]], images_per_step: int, window: int,
+                         columns: Sequence[str]) -> list[dict[str, Any]]:
+    """Means of ``columns`` of train-table rows over windows of ``window`` training images.
+
+    Runs at different batch sizes log at different steps; counting images (``step`` x
+    ``images_per_step``, the global batch) puts them on one axis. Window ``k`` holds the rows with
+    ``k * window < images <= (k + 1) * window``. Each row is already the mean over its logging
+    interval, so a window's mean weights every interval alike. Returns one dict per non-empty
+    window: ``images_from``, ``images_to``, ``rows`` and the mean of each column (None where no
+    row of the window has a value for it).
+    """
+    if images_per_step < 1 or window < 1:
+        raise ValueError(f"images_per_step ({images_per_step}) and window ({window}) must be >= 1")
+    buckets: dict[int, list[Mapping[str, Any]]] = {}
+    for r in rows:
+        images = int(r["step"]) * images_per_step
+        buckets.setdefault((images - 1) // window, []).append(r)
+    out = []
+    for k in sorted(buckets):
+        sel = buckets[k]
+        entry: dict[str, Any] = {"images_from": k * window, "images_to": (k + 1) * window, "rows": len(sel)}
+        for c in columns:
+            vals = [float(r[c]) for r in sel if isinstance(r.get(c), (int, float))]
+            entry[c] = sum(vals) / len(vals) if vals else None
+        out.append(entry)
+    return out
