@@ -278,13 +278,17 @@ def _num(v: Any) -> Any:
     return v
 
 
-def read_eval_table(run_dir: str | Path) -> list[dict[str, Any]]:
-    """The rows of ``<run>/metrics/eval.tsv`` with numbers parsed (empty list if absent)."""
-    path = Path(run_dir) / "metrics" / "eval.tsv"
+def _read_metrics_table(run_dir: str | Path, name: str) -> list[dict[str, Any]]:
+    path = Path(run_dir) / "metrics" / name
     if not path.is_file():
         return []
     with open(path, encoding="utf-8", newline="") as fh:
         return [{k: _num(v) for k, v in r.items()} for r in csv.DictReader(fh, delimiter="\t")]
+
+
+def read_eval_table(run_dir: str | Path) -> list[dict[str, Any]]:
+    """The rows of ``<run>/metrics/eval.tsv`` with numbers parsed (empty list if absent)."""
+    return _read_metrics_table(run_dir, "eval.tsv")
 
 
 def read_summary(run_dir: str | Path) -> dict[str, Any]:
@@ -294,11 +298,7 @@ def read_summary(run_dir: str | Path) -> dict[str, Any]:
 
 def read_train_table(run_dir: str | Path) -> list[dict[str, Any]]:
     """The rows of ``<run>/metrics/train.tsv`` with numbers parsed (empty list if absent)."""
-    path = Path(run_dir) / "metrics" / "train.tsv"
-    if not path.is_file():
-        return []
-    with open(path, encoding="utf-8", newline="") as fh:
-        return [{k: _num(v) for k, v in r.items()} for r in csv.DictReader(fh, delimiter="\t")]
+    return _read_metrics_table(run_dir, "train.tsv")
 
 
 def means_by_images_seen(rows: Sequence[Mapping[str, Any]], images_per_step: int, window: int,
