@@ -14,6 +14,15 @@ from yopo.train.logging import TrainLogger, means_by_images_seen, read_train_tab
 SCRIPT = Path(__file__).resolve().parents[2] / "benchmarks" / "compare_train_losses.py"
 
 
+@pytest.fixture(scope="module")
+def cmp():
+    """benchmarks/compare_train_losses.py as a module."""
+    spec = importlib.util.spec_from_file_location("compare_train_losses", SCRIPT)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
 def _log_run(run: Path, batch: int, steps: int, loss_of_images, log_every: int = 2) -> None:
     """A run folder whose train.tsv the real logger writes; the loss is a function of images seen."""
     lg = TrainLogger(run, total_steps=steps, log_every=log_every, stream=io.StringIO(), use_tqdm=False)
@@ -39,11 +48,8 @@ def test_windows_count_images_not_steps(tmp_path):
         means_by_images_seen(rows, images_per_step=0, window=8, columns=["loss_depth"])
 
 
-def test_two_batch_sizes_with_one_curve_read_level(tmp_path, capsys):
+def test_two_batch_sizes_with_one_curve_read_level(cmp, tmp_path, capsys):
     """Runs at batch 2 and 4 whose loss depends only on images seen compare as equal per window."""
-    spec = importlib.util.spec_from_file_location("compare_train_losses", SCRIPT)
-    cmp = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(cmp)
 
     def curve(images: int) -> float:
         return 100.0 / images
@@ -66,10 +72,7 @@ def test_two_batch_sizes_with_one_curve_read_level(tmp_path, capsys):
     assert pct == pytest.approx((b4x2 / b2 - 1) * 100, abs=1) and 90 < pct < 110
 
 
-def test_errors_name_the_run_and_what_is_missing(tmp_path):
-    spec = importlib.util.spec_from_file_location("compare_train_losses", SCRIPT)
-    cmp = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(cmp)
+def test_errors_name_the_run_and_what_is_missing(cmp, tmp_path):
     _log_run(tmp_path / "a", batch=2, steps=4, loss_of_images=float)
     with pytest.raises(SystemExit, match="no train_summary.json"):
         cmp.parse_run(str(tmp_path / "a"))
