@@ -63,7 +63,7 @@ def main(argv=None) -> int:
     sys.path.insert(0, str(REPO))
     from yopo.config import load_params
     from yopo.io import write_json_atomic
-    from yopo.train.engine import run_training
+    from yopo.train.stage import run_training
     from yopo.train.logging import read_eval_table
 
     overrides = [f"train.max_minutes={a.minutes}", f"train.eval_every_steps={a.eval_every_steps}", *a.overrides]

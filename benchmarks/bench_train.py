@@ -79,7 +79,9 @@ def main(argv=None) -> int:
     import torch
 
     from yopo.config import load_params
-    from yopo.train.engine import Trainer, YopoStep, settings_from_params
+    from yopo.train.engine import Trainer
+    from yopo.train.settings import settings_from_params
+    from yopo.train.step import YopoStep
     from yopo.model.yopo import build_model
     from yopo.train.losses import build_criterion
 

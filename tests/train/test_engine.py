@@ -11,8 +11,9 @@ import torch
 
 from yopo.config import load_params
 from yopo.io import ConfigError, safe_torch_load
-from yopo.train.engine import (LRSchedule, ModelEMA, build_adamw, build_param_groups, derive_accumulation,
-                               settings_from_params)
+from yopo.train.optim import ModelEMA, build_adamw, build_param_groups
+from yopo.train.schedule import LRSchedule
+from yopo.train.settings import derive_accumulation, settings_from_params
 from yopo.train.logging import read_eval_table, read_summary
 
 from .toy import ToyModel, ToyStep, flat_params, make_trainer, toy_settings
@@ -87,7 +88,7 @@ def test_budget_progress_moves_the_schedule_forward_never_back():
 
 
 def test_pose_loss_warmup_scales_only_the_pose_terms():
-    from yopo.train.engine import YopoStep
+    from yopo.train.step import YopoStep
 
     class Criterion(torch.nn.Module):
         weight_dict = {"loss_ce": 1.0, "loss_bbox_0": 5.0, "loss_rot": 5.0, "loss_depth_dn_1": 50.0}
@@ -113,7 +114,7 @@ def test_pose_loss_warmup_scales_only_the_pose_terms():
 
 
 def test_pose_loss_factor_delays_then_ramps():
-    from yopo.train.engine import pose_loss_factor
+    from yopo.train.schedule import pose_loss_factor
 
     assert [pose_loss_factor(k, 4) for k in range(5)] == [0.25, 0.5, 0.75, 1.0, 1.0]
     assert [pose_loss_factor(k, 4, warmup_start=3) for k in range(9)] == [0, 0, 0, 0.25, 0.5, 0.75, 1.0, 1.0, 1.0]
@@ -126,7 +127,7 @@ def test_pose_loss_factor_delays_then_ramps():
 
 
 def test_pose_loss_scale_before_the_first_lr_drop():
-    from yopo.train.engine import pose_loss_factor
+    from yopo.train.schedule import pose_loss_factor
 
     # the scale multiplies the ramp until the first drop, then the weights are the paper's
     assert [pose_loss_factor(k, 2, 1, 0.5, lr_dropped=False) for k in range(4)] == [0, 0.25, 0.5, 0.5]
@@ -365,7 +366,7 @@ def test_cli_trains_tiny_yopo_end_to_end(tmp_path, tiny_index, capsys):
 
 def test_held_out_evaluator_post_processes_with_the_evaluation_options():
     from yopo.postprocess import PostprocessOptions
-    from yopo.train.engine import HeldOutEvaluator
+    from yopo.train.held_out import HeldOutEvaluator
 
     class SameBox(torch.nn.Module):  # 4 queries x 3 classes, all on one box: 12 pairs, 1 object
         def forward(self, images, masks, intrinsics, sizes):

@@ -24,7 +24,8 @@ ROOT = Path(__file__).resolve().parents[2]
 if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
 
-from yopo.train.engine import Trainer, TrainSettings  # noqa: E402
+from yopo.train.engine import Trainer  # noqa: E402
+from yopo.train.settings import TrainSettings  # noqa: E402
 
 
 class ToyDataset(Dataset):

@@ -55,7 +55,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     from ..config import load_params
     from ..train.distributed import cleanup_distributed
-    from ..train.engine import run_training
+    from ..train.stage import run_training
 
     params = load_params(args.params, variant=args.variant, overrides=args.overrides)
     try:

@@ -1,6 +1,14 @@
-"""Training: matcher and losses (``matcher.py``, ``losses.py``), the loop (``engine.py``),
-resumable checkpoints (``checkpoint.py``), DDP helpers (``distributed.py``) and metrics logging
-(``logging.py``). Entry point: ``python -m yopo train`` (:func:`yopo.train.engine.run_training`).
+"""Training, one idea per module:
+
+* ``matcher.py``, ``losses.py``: the Hungarian matcher and ``SetCriterion``;
+* ``settings.py``: the knobs of a stage (``params['train']``, ``finetune.*``) and the accumulation;
+* ``optim.py``: the parameter groups, AdamW and the EMA; ``schedule.py``: the lr and pose-loss schedules;
+* ``step.py``: YOPO's forward-and-loss step; ``held_out.py``: the evaluation run during training;
+* ``engine.py``: the loop (``Trainer``: accumulation, AMP, DDP, checkpoints, budget, guard rails);
+* ``checkpoint.py``: atomic, resumable checkpoints; ``distributed.py``: DDP helpers and the
+  resumable sampler; ``logging.py``: progress lines, metric tables and DVC plots;
+* ``stage.py``: one stage from params, the body of ``python -m yopo train``
+  (:func:`yopo.train.stage.run_training`).
 
 Where the paper's training facts live:
 
@@ -11,4 +19,5 @@ Where the paper's training facts live:
   as the paper only names the learning rate).
 """
 
-__all__ = ["engine", "checkpoint", "distributed", "logging"]
+__all__ = ["matcher", "losses", "settings", "optim", "schedule", "step", "held_out", "engine", "checkpoint",
+           "distributed", "logging", "stage"]

@@ -1,51 +1,40 @@
-"""The training loop: AdamW with a backbone learning rate, step schedule, clipping, gradient
-accumulation, AMP, EMA, DDP, periodic checkpoints and held-out evaluation, guard rails.
+"""The training loop (:class:`Trainer`): gradient accumulation, clipping, AMP, EMA, DDP, the
+schedules, periodic checkpoints and held-out evaluation, the time budget, and the guard rails.
 
-Paper (Implementation Details / Experimental Settings) and DINO (``config/DINO/DINO_4scale.py``):
-AdamW, lr 1e-4 (backbone 1e-5: parameters whose name contains ``backbone``), weight decay 1e-4
-on all parameters, gradient-norm clipping at 0.1, 12 epochs with the lr multiplied by 0.1 after
-epoch 11, global batch 16. HouseCat6D uses lr 2e-4 (the ``housecat6d`` variant); RFT fine-tunes
-the joint model on REAL275 for 12 more epochs (``finetune.*``).
-
-Global batch = ``batch_size_per_gpu`` x world size x accumulation steps; the accumulation is
-derived (:func:`derive_accumulation`) and a global batch that is not a multiple of
-``batch_size_per_gpu x world size`` is an error. The schedule is a pure function of the
-optimizer-step counter (:class:`LRSchedule`), so a resumed run applies exactly the same
-learning rates.
+Paper (Implementation Details) and DINO (``config/DINO/DINO_4scale.py``): gradient-norm clipping
+at 0.1, 12 epochs, global batch 16. The knobs are :class:`yopo.train.settings.TrainSettings`; the
+optimizer and EMA come from :mod:`yopo.train.optim`, the learning-rate and pose-loss schedules
+from :mod:`yopo.train.schedule`. A stage built from params is :func:`yopo.train.stage.run_training`.
 
 The model-specific part of a step is a callable ``step_fn(model, batch) -> (total, terms)``
-(:class:`YopoStep` for the real model: move the batch, forward, ``SetCriterion``, weighted sum);
-the loop itself does not know about poses, which keeps it testable with tiny stand-ins.
+(:class:`yopo.train.step.YopoStep` for the real model); the loop itself does not know about
+poses, which keeps it testable with tiny stand-ins.
 """
 
 from __future__ import annotations
 
 import contextlib
-import copy
-import json
 import math
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable, Iterable, Mapping, Sequence
+from typing import Any, Callable, Iterable, Mapping
 
 import torch
 from torch import nn
 from torch.utils.data import DataLoader, Dataset
 
 from ..io import ConfigError, YopoError, write_json_atomic
-from ..postprocess import PostprocessOptions
 from . import checkpoint as ckpt_mod
 from .checkpoint import CheckpointError, capture_rng_state, restore_rng_state, unwrap_model
 from .distributed import (DistInfo, ResumableDistributedSampler, SeededSampleDataset, all_reduce_sum, any_rank, max_over_ranks,
                           barrier, is_dist)
 from .logging import TrainLogger
+from .optim import ModelEMA, build_adamw, build_param_groups
+from .schedule import LRSchedule, pose_loss_factor
+from .settings import TrainSettings, derive_accumulation
 
-__all__ = [
-    "TrainSettings", "derive_accumulation", "build_param_groups", "build_adamw", "OPTIMIZER_IMPLS", "LRSchedule",
-    "ModelEMA", "Trainer", "pose_loss_factor",
-    "TrainResult", "NonFiniteLossError", "TrainingOOMError", "YopoStep", "settings_from_params",
-]
+__all__ = ["Trainer", "TrainResult", "NonFiniteLossError", "TrainingOOMError", "seed_everything"]
 
 StepFn = Callable[[nn.Module, Any], "tuple[torch.Tensor, dict[str, torch.Tensor]]"]
 EvalFn = Callable[[nn.Module, int, int], Mapping[str, float]]
@@ -59,260 +48,6 @@ class TrainingOOMError(YopoError):
     """The accelerator ran out of memory; the message says how to fit the batch."""
 
 
-# --------------------------------------------------------------------------- settings
-
-
-@dataclass
-class TrainSettings:
-    """The knobs of one training stage (from ``params['train']``, ``finetune.*`` applied for RFT)."""
-
-    epochs: int = 12
-    lr: float = 1e-4
-    lr_backbone: float = 1e-5
-    weight_decay: float = 1e-4
-    clip_max_norm: float = 0.1
-    optimizer_impl: str = "auto"            # AdamW kernel: auto | fused | foreach | for_loop (see build_adamw)
-    lr_schedule: str = "step"               # step (DINO) | cosine
-    lr_drop_epochs: Sequence[int] = (11,)
-    lr_gamma: float = 0.1
-    warmup_steps: int = 0
-    min_lr_ratio: float = 0.0               # cosine floor as a fraction of the base lr
-    global_batch_size: int = 16
-    batch_size_per_gpu: int = 4
-    amp: bool = True
-    amp_dtype: str = "bfloat16"
-    seed: int = 42
-    num_workers: int = 2
-    ema_enabled: bool = False
-    ema_decay: float = 0.9997
-    checkpoint_every_steps: int = 500
-    log_every_steps: int = 20
-    eval_every_epochs: int = 1              # 0: only after the last epoch
-    eval_every_steps: int = 0               # also every N optimizer steps (0: off); for learning curves
-    max_minutes: float | None = None        # training wall-clock budget (CPU demo; evaluation excluded); None: no limit
-    budget_schedule: bool = False           # the lr schedule also advances with the time budget (see LRSchedule.factor)
-    pose_loss_warmup_steps: int = 0         # pose loss weights ramp linearly from 0 to 1 over these steps (0: off)
-    pose_loss_warmup_start: int = 0         # ... after this many detection-only steps (pose weights 0 until then)
-    pose_loss_scale_before_drop: float = 1.0  # pose weights x this until the first lr drop (step schedule)
-    find_unused_parameters: bool = False
-    dvclive: bool = False
-
-    def to_dict(self) -> dict[str, Any]:
-        d = asdict(self)
-        d["lr_drop_epochs"] = list(self.lr_drop_epochs)
-        return d
-
-
-def settings_from_params(params: Mapping[str, Any], finetune: bool = False) -> TrainSettings:
-    """Build :class:`TrainSettings` from validated params; ``finetune`` applies ``finetune.*`` (RFT)."""
-    tr = params["train"]
-    ema = tr.get("ema", {}) or {}
-    s = TrainSettings(
-        epochs=tr["epochs"], lr=tr["lr"], lr_backbone=tr["lr_backbone"], weight_decay=tr["weight_decay"],
-        clip_max_norm=tr["clip_max_norm"], optimizer_impl=tr.get("optimizer_impl", "auto"),
-        lr_schedule=tr.get("lr_schedule", "step"),
-        lr_drop_epochs=tuple(tr["lr_drop_epochs"]), lr_gamma=tr["lr_gamma"], warmup_steps=tr.get("warmup_steps", 0),
-        min_lr_ratio=tr.get("min_lr_ratio", 0.0),
-        global_batch_size=tr["global_batch_size"], batch_size_per_gpu=tr["batch_size_per_gpu"], amp=tr["amp"],
-        amp_dtype=tr.get("amp_dtype", "bfloat16"), seed=int(params.get("seed", 42)),
-        num_workers=int(params.get("data", {}).get("loader", {}).get("num_workers", 2)),
-        ema_enabled=bool(ema.get("enabled", False)), ema_decay=float(ema.get("decay", 0.9997)),
-        checkpoint_every_steps=tr["checkpoint_every_steps"], log_every_steps=tr["log_every_steps"],
-        eval_every_epochs=tr.get("eval_every_epochs", 1), eval_every_steps=tr.get("eval_every_steps", 0),
-        max_minutes=tr.get("max_minutes"), budget_schedule=bool(tr.get("budget_schedule", False)),
-        pose_loss_warmup_steps=int(tr.get("pose_loss_warmup_steps", 0)),
-        pose_loss_warmup_start=int(tr.get("pose_loss_warmup_start", 0)),
-        pose_loss_scale_before_drop=float(tr.get("pose_loss_scale_before_drop", 1.0)),
-        find_unused_parameters=bool(params.get("distributed", {}).get("find_unused_parameters", False)),
-        dvclive=bool(tr.get("dvclive", False)),
-    )
-    if finetune:
-        ft = params["finetune"]
-        s.epochs = ft["epochs"]
-        s.lr = ft["lr"]
-        s.lr_backbone = ft.get("lr_backbone", s.lr_backbone)
-        s.lr_drop_epochs = tuple(ft["lr_drop_epochs"])
-        s.warmup_steps = ft.get("warmup_steps", 0)
-        s.pose_loss_warmup_steps = 0  # RFT starts from a model that already has its pose heads
-        s.pose_loss_warmup_start = 0
-        s.pose_loss_scale_before_drop = 1.0
-    if s.pose_loss_scale_before_drop != 1.0 and s.lr_schedule != "step":
-        raise ConfigError(f"train.pose_loss_scale_before_drop={s.pose_loss_scale_before_drop}: it applies until the "
-                          f"first lr drop, which train.lr_schedule={s.lr_schedule!r} does not have; use "
-                          "lr_schedule: step or set it to 1.0")
-    return s
-
-
-def derive_accumulation(global_batch: int, per_gpu: int, world_size: int) -> int:
-    """Accumulation steps so that ``per_gpu x world_size x steps == global_batch``.
-
-    Raises :class:`ConfigError` naming the three numbers when they do not divide.
-    """
-    per_step = per_gpu * world_size
-    if global_batch < per_step or global_batch % per_step:
-        raise ConfigError(
-            f"train.global_batch_size={global_batch} is not a multiple of train.batch_size_per_gpu={per_gpu} "
-            f"x {world_size} process(es) = {per_step}; choose a global batch that is, or change the per-GPU batch")
-    return global_batch // per_step
-
-
-# --------------------------------------------------------------------------- optimizer and schedule
-
-
-def build_param_groups(model: nn.Module, lr: float, lr_backbone: float, weight_decay: float) -> list[dict[str, Any]]:
-    """DINO's two groups ('default' param_dict_type): names containing ``backbone`` get ``lr_backbone``;
-    weight decay on every parameter. Frozen parameters (requires_grad False) are left out."""
-    main, backbone = [], []
-    for name, p in unwrap_model(model).named_parameters():
-        if not p.requires_grad:
-            continue
-        (backbone if "backbone" in name else main).append(p)
-    groups = [{"params": main, "lr": lr, "initial_lr": lr, "weight_decay": weight_decay, "name": "default"}]
-    if backbone:
-        groups.append({"params": backbone, "lr": lr_backbone, "initial_lr": lr_backbone,
-                       "weight_decay": weight_decay, "name": "backbone"})
-    return groups
-
-
-OPTIMIZER_IMPLS = ("auto", "fused", "foreach", "for_loop")
-
-
-def build_adamw(groups: list[dict[str, Any]], lr: float, weight_decay: float, impl: str = "auto") -> torch.optim.AdamW:
-    """AdamW over ``groups`` with the kernel ``impl`` (``train.optimizer_impl``).
-
-    All kernels compute the same update and differ only in rounding. ``fused`` (one kernel for
-    every tensor) takes about 2.5 ms against 18 ms for PyTorch's CPU default (``for_loop``) on the
-    tiny model's 227 tensors: its training step at batch 2 drops from about 215 to 191-197 ms
-    (``benchmarks/bench_train.py --batch 2 --set train.optimizer_impl=...``).
-    ``auto`` takes ``fused`` where this torch build and the parameters' device and dtype allow
-    it (CPU and CUDA in torch >= 2.4) and PyTorch's own default otherwise.
-    """
-    if impl not in OPTIMIZER_IMPLS:
-        raise ConfigError(f"train.optimizer_impl: {impl!r} is not allowed; allowed values: {', '.join(OPTIMIZER_IMPLS)}")
-    kwargs: dict[str, Any] = {"lr": lr, "weight_decay": weight_decay}
-    if impl == "foreach":
-        return torch.optim.AdamW(groups, foreach=True, **kwargs)
-    if impl == "for_loop":
-        return torch.optim.AdamW(groups, foreach=False, **kwargs)
-    try:
-        return torch.optim.AdamW(groups, fused=True, **kwargs)
-    except (RuntimeError, ValueError) as err:  # torch refuses fused for this device or dtype
-        if impl == "fused":
-            raise ConfigError(f"train.optimizer_impl: fused AdamW is not available here ({err}); "
-                              "use auto, foreach or for_loop") from err
-        return torch.optim.AdamW(groups, **kwargs)
-
-
-def pose_loss_factor(step: int, warmup_steps: int, warmup_start: int = 0, scale_before_drop: float = 1.0,
-                     lr_dropped: bool = True) -> float:
-    """Factor on every pose loss weight before optimizer step ``step`` (0-based): 0 for the first
-    ``warmup_start`` steps (detection only), then a linear ramp to 1 over ``warmup_steps``
-    (``train.pose_loss_warmup_start`` / ``pose_loss_warmup_steps``), times ``scale_before_drop``
-    (``train.pose_loss_scale_before_drop``) while the lr has not had its first drop (``lr_dropped``,
-    :meth:`LRSchedule.drops_passed`). A pure function of the step and the schedule, so a resumed run
-    ramps exactly as an uninterrupted one."""
-    done = step + 1 - int(warmup_start)
-    if done <= 0:
-        return 0.0
-    f = 1.0 if warmup_steps <= 0 else min(1.0, done / int(warmup_steps))
-    return f if lr_dropped else f * float(scale_before_drop)
-
-
-class LRSchedule:
-    """Learning-rate factor as a pure function of the optimizer step (0-based, before the step).
-
-    ``step`` kind (DINO StepLR, stepped per epoch): factor = gamma ** (number of drop epochs <= epoch),
-    epoch = step // steps_per_epoch. ``cosine``: half cosine from 1 to ``min_lr_ratio`` over the run.
-    Both are multiplied by a linear warm-up from 1/warmup to 1 over the first ``warmup_steps``.
-    """
-
-    def __init__(self, kind: str, steps_per_epoch: int, total_steps: int, drop_epochs: Sequence[int] = (),
-                 gamma: float = 0.1, warmup_steps: int = 0, min_lr_ratio: float = 0.0) -> None:
-        if kind not in ("step", "cosine"):
-            raise ConfigError(f"train.lr_schedule: {kind!r} is not allowed; allowed values: 'step', 'cosine'")
-        self.kind = kind
-        self.steps_per_epoch = max(1, int(steps_per_epoch))
-        self.total_steps = max(1, int(total_steps))
-        self.drop_epochs = sorted(int(e) for e in drop_epochs)
-        self.gamma = float(gamma)
-        self.warmup_steps = int(warmup_steps)
-        self.min_lr_ratio = float(min_lr_ratio)
-
-    def factor(self, step: int, budget_progress: float | None = None) -> float:
-        """``budget_progress`` (fraction of a time budget spent, ``train.budget_schedule``): the
-        schedule runs at the faster of the step count and the budget, so that a run stopped by
-        its budget still reaches its drops (the drop epochs become fractions of the run)."""
-        if self.kind == "step":
-            f = self.gamma ** self.drops_passed(step, budget_progress)
-        else:
-            progress = min(self._progress(step, budget_progress), 1.0)
-            f = self.min_lr_ratio + (1 - self.min_lr_ratio) * 0.5 * (1 + math.cos(math.pi * progress))
-        if self.warmup_steps > 0 and step < self.warmup_steps:
-            f *= (step + 1) / self.warmup_steps
-        return f
-
-    def _progress(self, step: int, budget_progress: float | None) -> float:
-        progress = step / self.total_steps
-        return progress if budget_progress is None else max(progress, float(budget_progress))
-
-    def drops_passed(self, step: int, budget_progress: float | None = None) -> int:
-        """Number of lr drops before optimizer step ``step`` (always 0 for ``cosine``)."""
-        if self.kind != "step":
-            return 0
-        # drops when epoch = step // steps_per_epoch reaches e, i.e. progress >= e / epochs
-        epochs = self.total_steps / self.steps_per_epoch
-        progress = self._progress(step, budget_progress)
-        return sum(1 for e in self.drop_epochs if progress * epochs >= e - 1e-9)
-
-    def apply(self, optimizer: torch.optim.Optimizer, step: int, budget_progress: float | None = None) -> None:
-        f = self.factor(step, budget_progress)
-        for g in optimizer.param_groups:
-            g["lr"] = g["initial_lr"] * f
-
-    def state_dict(self) -> dict[str, Any]:
-        return {"kind": self.kind, "steps_per_epoch": self.steps_per_epoch, "total_steps": self.total_steps,
-                "drop_epochs": list(self.drop_epochs), "gamma": self.gamma, "warmup_steps": self.warmup_steps,
-                "min_lr_ratio": self.min_lr_ratio}
-
-
-class ModelEMA:
-    """Exponential moving average of the weights (DINO's ``use_ema``, decay 0.9997).
-
-    The effective decay ramps as ``min(decay, (1 + n) / (10 + n))`` over the first updates so that
-    the average of a short run is not dominated by the random initialisation. Buffers are copied.
-    """
-
-    def __init__(self, model: nn.Module, decay: float = 0.9997) -> None:
-        self.decay = float(decay)
-        self.module = copy.deepcopy(unwrap_model(model)).eval()
-        for p in self.module.parameters():
-            p.requires_grad_(False)
-        self.updates = 0
-
-    @torch.no_grad()
-    def update(self, model: nn.Module) -> None:
-        self.updates += 1
-        d = min(self.decay, (1 + self.updates) / (10 + self.updates))
-        src = unwrap_model(model).state_dict()
-        for k, v in self.module.state_dict().items():
-            s = src[k].detach()
-            if v.dtype.is_floating_point:
-                v.mul_(d).add_(s.to(v.dtype), alpha=1 - d)
-            else:
-                v.copy_(s)
-
-    def state_dict(self) -> dict[str, Any]:
-        return {"decay": self.decay, "updates": self.updates, "module": self.module.state_dict()}
-
-    def load_state_dict(self, state: Mapping[str, Any]) -> None:
-        self.decay = float(state["decay"])
-        self.updates = int(state["updates"])
-        self.module.load_state_dict(state["module"])
-
-
-# --------------------------------------------------------------------------- the YOPO step
-
-
 def seed_everything(seed: int) -> None:
     """Seed python's, numpy's and torch's (CPU and CUDA) global RNGs."""
     import random
@@ -322,128 +57,6 @@ def seed_everything(seed: int) -> None:
     random.seed(seed)
     np.random.seed(seed % 2**32)
     torch.manual_seed(seed)
-
-
-def _to_float32(obj: Any) -> Any:
-    """Floating tensors in a nested output structure as float32 (others unchanged)."""
-    if isinstance(obj, torch.Tensor):
-        return obj.float() if obj.is_floating_point() and obj.dtype != torch.float32 else obj
-    if isinstance(obj, dict):
-        return {k: _to_float32(v) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple)):
-        return type(obj)(_to_float32(v) for v in obj)
-    return obj
-
-
-def _to_device(obj: Any, device: torch.device) -> Any:
-    if isinstance(obj, torch.Tensor):
-        return obj.to(device, non_blocking=True)
-    if isinstance(obj, dict):
-        return {k: _to_device(v, device) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple)):
-        return type(obj)(_to_device(v, device) for v in obj)
-    return obj
-
-
-class YopoStep:
-    """``step_fn`` of the YOPO model: batch ``(images, masks, targets)`` from
-    ``yopo.data.dataset.collate_fn`` -> ``model(images, masks, K, image_sizes, targets)`` ->
-    ``SetCriterion`` -> Eq. (L_total) summed over stages (``yopo.train.losses.total_loss``).
-
-    Returns ``(total, terms)``: every weighted, unweighted loss term of the criterion (final layer,
-    auxiliary layers ``_i``, proposals ``_interm``, denoising ``_dn*``), all checked for finiteness;
-    :meth:`log_filter` keeps the final-layer terms for the logs (the other stages would add ~40
-    columns; ``yopo.train.losses.split_by_stage`` regroups them when needed).
-    """
-
-    def __init__(self, criterion: nn.Module, device: torch.device | str) -> None:
-        self.criterion = criterion
-        self.device = torch.device(device)
-        # factor on every pose term's weight (pose_loss_factor of train.pose_loss_warmup_*; the Trainer sets it per step)
-        self.pose_weight = 1.0
-
-    @staticmethod
-    def log_filter(key: str) -> bool:
-        from .losses import DETECTION_TERMS, POSE_TERMS
-
-        return key in DETECTION_TERMS or key in POSE_TERMS
-
-    def __call__(self, model: nn.Module, batch: Any) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
-        from .losses import total_loss
-
-        images, masks, targets = batch
-        images = images.to(self.device, non_blocking=True)
-        masks = masks.to(self.device, non_blocking=True)
-        targets = [_to_device(t, self.device) for t in targets]
-        intrinsics = torch.stack([t["K"] for t in targets]).to(images.dtype)
-        image_sizes = torch.stack([t["size_hw"] for t in targets])
-        outputs = model(images, masks, intrinsics, image_sizes, targets)
-        # The losses run in float32 outside autocast: the Hungarian matcher hands its cost matrix to
-        # scipy (no bfloat16 in numpy) and arccos / focal terms are fragile in 16-bit.
-        with torch.autocast(self.device.type, enabled=False):
-            loss_dict = self.criterion(_to_float32(outputs), targets)
-        weight_dict = self.criterion.weight_dict
-        if self.pose_weight != 1.0:
-            from .losses import is_pose_term
-
-            weight_dict = {k: w * self.pose_weight if is_pose_term(k) else w for k, w in weight_dict.items()}
-        total = total_loss(loss_dict, weight_dict)
-        # pose terms are logged while their warm-up weight is still 0
-        terms = {k: v for k, v in loss_dict.items() if self.criterion.weight_dict.get(k, 0) != 0}
-        return total, terms
-
-
-class HeldOutEvaluator:
-    """``eval_fn`` for :class:`Trainer`: predictions on a held-out dataset -> the evaluation metrics.
-
-    Runs the model in eval mode on the first ``max_images`` images (all when None) of ``dataset``
-    (a ``YopoDataset`` with ``train=False``), post-processes with ``yopo.postprocess`` (``options``:
-    ``top_n``, ``score_threshold``, selection and NMS of ``params['evaluation']``, see
-    :class:`yopo.postprocess.PostprocessOptions`), and evaluates with ``yopo.evaluation.evaluate``
-    under ``protocol``. Returns the mean metrics in percent with lower-case keys (``iou25``,
-    ``iou50``, ``iou75``, ``5deg2cm``, ..., ``10deg10cm``, ``10deg``, ``10cm``) and ``eval_images``.
-    If ``predictions_dir`` is given, the records are also written there (``step_XXXXXXX.npz``).
-    """
-
-    def __init__(self, dataset: Dataset, collate_fn: Callable, device: torch.device | str, protocol: str = "nocs",
-                 options: PostprocessOptions | None = None, max_images: int | None = None,
-                 batch_size: int = 4, predictions_dir: str | Path | None = None) -> None:
-        self.dataset = dataset
-        self.collate_fn = collate_fn
-        self.device = torch.device(device)
-        self.protocol = protocol
-        self.options = options if options is not None else PostprocessOptions()
-        n = len(dataset)  # type: ignore[arg-type]
-        self.indices = list(range(n if max_images is None else min(n, int(max_images))))
-        self.batch_size = batch_size
-        self.predictions_dir = Path(predictions_dir) if predictions_dir else None
-
-    def predict_records(self, model: nn.Module) -> list[dict[str, Any]]:
-        from ..postprocess import postprocess, to_prediction_records
-
-        records: list[dict[str, Any]] = []
-        for i in range(0, len(self.indices), self.batch_size):
-            images, masks, targets = self.collate_fn([self.dataset[j] for j in self.indices[i:i + self.batch_size]])
-            images, masks = images.to(self.device), masks.to(self.device)
-            intrinsics = torch.stack([t["K"] for t in targets]).to(self.device, images.dtype)
-            sizes = torch.stack([t["size_hw"] for t in targets]).to(self.device)
-            outputs = model(images, masks, intrinsics, sizes)
-            dets = postprocess(outputs, sizes.cpu(), **self.options.kwargs())
-            records.extend(to_prediction_records(dets, targets))
-        return records
-
-    def __call__(self, model: nn.Module, step: int, epoch: int) -> dict[str, float]:
-        from ..evaluation import evaluate, write_predictions
-
-        records = self.predict_records(model)
-        if self.predictions_dir is not None:
-            from ..evaluation import get_protocol
-
-            write_predictions(self.predictions_dir / f"step_{step:07d}.npz", records, get_protocol(self.protocol).categories)
-        result = evaluate(records, self.protocol)
-        out = {k.lower(): (float(v) if v is not None else float("nan")) for k, v in result["mean"].items()}
-        out["eval_images"] = len(records)
-        return out
 
 
 # --------------------------------------------------------------------------- the loop
@@ -852,124 +465,3 @@ class Trainer:
                 "settings": self.s.to_dict(), "last_eval": self.last_eval})
         barrier()
         return path
-
-
-# --------------------------------------------------------------------------- one stage from params
-
-
-def pick_device(requested: str | None, dist_info: DistInfo) -> torch.device:
-    """``cuda:LOCAL_RANK`` when CUDA is available (or requested), else CPU."""
-    if requested in (None, "auto"):
-        requested = "cuda" if torch.cuda.is_available() else "cpu"
-    if requested.startswith("cuda"):
-        if not torch.cuda.is_available():
-            raise ConfigError(f"--device {requested}: CUDA is not available on this machine")
-        return torch.device("cuda", dist_info.local_rank if requested == "cuda" else torch.device(requested).index)
-    return torch.device(requested)
-
-
-def load_init_weights(model: nn.Module, path: str | Path) -> None:
-    """Load an init file (``yopo init`` output, a joint ``model.pt``, a training checkpoint) strictly;
-    a mismatch raises :class:`CheckpointError` listing the first missing / unexpected / reshaped keys."""
-    sd = ckpt_mod.model_state_from_file(path)
-    own = model.state_dict()
-    missing = [k for k in own if k not in sd]
-    unexpected = [k for k in sd if k not in own]
-    reshaped = [f"{k} {tuple(sd[k].shape)} vs {tuple(v.shape)}" for k, v in own.items() if k in sd and sd[k].shape != v.shape]
-    if missing or unexpected or reshaped:
-        def head(xs: list[str]) -> str:
-            return ", ".join(xs[:5]) + (f" (+{len(xs) - 5} more)" if len(xs) > 5 else "")
-        raise CheckpointError(
-            f"{path}: does not fit the model built from params (missing {len(missing)}: {head(missing)}; "
-            f"unexpected {len(unexpected)}: {head(unexpected)}; shape mismatch {len(reshaped)}: {head(reshaped)}). "
-            "Build the init file with `python -m yopo init` for the same variant")
-    model.load_state_dict(sd)
-
-
-def run_training(params: Mapping[str, Any], train_index: Sequence[str], out: str | Path,
-                 val_index: str | None = None, init: str | Path | None = None, resume: bool = False,
-                 finetune: bool = False, device: str | None = None, log_stream: Any = None,
-                 restart_if_changed: bool = False) -> TrainResult:
-    """Train one stage from validated params (the body of ``python -m yopo train``).
-
-    Args:
-        params: from :func:`yopo.config.load_params` (variant applied).
-        train_index: index folders (or dataset names under ``results/index``) joined for training.
-        out: the run folder.
-        val_index: held-out index folder evaluated every ``train.eval_every_epochs`` epochs.
-        init: initial weights (``yopo init`` output or, for RFT, the joint stage's ``model.pt``).
-        resume: continue from ``<out>/checkpoints/last.pt`` when it exists (else start fresh).
-            Without it an existing checkpoint is an error, so a run is never overwritten by accident.
-            A checkpoint written with other params (:func:`yopo.train.checkpoint.params_differences`)
-            is refused, naming the keys, unless ``restart_if_changed``.
-        restart_if_changed: with ``resume``, move a checkpoint of other params (and the rest of the
-            folder) to ``<out>/superseded/<UTC time>/`` and train from the start (the Snakemake rules
-            pass it: a params.yaml edit re-runs the job, which must then train the edited configuration).
-        finetune: use ``finetune.*`` (epochs, lr, lr_drop_epochs) instead of ``train.*`` (RFT).
-    """
-    from ..categories import CATEGORY_SETS
-    from ..data.dataset import build_dataset, collate_fn
-    from ..model.yopo import build_model
-    from .distributed import init_distributed
-    from .losses import build_criterion
-
-    out = Path(out)
-    dist_info = init_distributed("cuda" if (device or "auto").startswith("cuda") or
-                                 (device in (None, "auto") and torch.cuda.is_available()) else "cpu")
-    dev = pick_device(device, dist_info)
-    settings = settings_from_params(params, finetune=finetune)
-    last = ckpt_mod.last_checkpoint(out)
-    if last is not None and not resume:
-        raise CheckpointError(f"{out}: holds a checkpoint ({last}); pass --resume to continue it, "
-                              "or choose another --out")
-    params_json = json.dumps({k: v for k, v in params.items() if not k.startswith("_")}, default=str)
-    last_ck = None
-    if last is not None:
-        # read once here (the params check must come before the init weights are loaded) and handed to load()
-        last_ck = ckpt_mod.load_checkpoint(last)
-        diff = ckpt_mod.resume_params_differences(last_ck.get("extra") or {},
-                                                  {"params_json": params_json, "finetune": finetune})
-        if diff and restart_if_changed:
-            barrier()  # every rank has read the checkpoint before it moves
-            if dist_info.is_main:
-                stamp = time.strftime("%Y%m%dT%H%M%SZ", time.gmtime())
-                moved = ckpt_mod.set_aside(out, stamp)
-                print(f"{out}: its run had other params ({', '.join(k for k, _, _ in diff[:8])}"
-                      f"{', ...' if len(diff) > 8 else ''}); moved it to {moved} and training from the start",
-                      file=log_stream, flush=True)
-            barrier()
-            last, last_ck = None, None
-        elif diff:
-            raise ckpt_mod.params_changed_error(last, diff)
-    if finetune and init is None and last is None:
-        raise ConfigError("--finetune needs --init (the joint stage's model.pt)")
-    train_set = build_dataset(list(train_index), dict(params), train=True)
-    cats = CATEGORY_SETS[train_set.category_set]
-    seed_everything(settings.seed)  # identical initial weights on every rank
-    model = build_model(params, cats.num_classes).to(dev)
-    if init is not None and last is None:
-        load_init_weights(model, init)
-    criterion = build_criterion(params, cats.num_classes).to(dev)
-    eval_fn = None
-    if val_index:
-        ev = params.get("evaluation", {})
-        val_set = build_dataset(val_index, dict(params), train=False)
-        eval_fn = HeldOutEvaluator(val_set, collate_fn, dev, protocol=ev.get("protocol", "nocs"),
-                                   options=PostprocessOptions.from_params(ev),
-                                   max_images=params["train"].get("eval_max_images"),
-                                   batch_size=settings.batch_size_per_gpu)
-    extra = {"variant": params.get("_variant", "base"), "finetune": bool(finetune),
-             "train_index": [str(p) for p in train_index], "val_index": str(val_index) if val_index else None,
-             "init": str(init) if init else None, "num_classes": cats.num_classes, "category_set": cats.name,
-             "params_json": params_json}
-    trainer = Trainer(model, YopoStep(criterion, dev), train_set, collate_fn, settings, out, dev, dist_info,
-                      eval_fn=eval_fn, extra_state=extra, log_stream=log_stream)
-    if last is not None:
-        trainer.load(last, checkpoint=last_ck)
-    if dist_info.is_main:
-        n_params = sum(p.numel() for p in model.parameters())
-        trainer_log = log_stream
-        print(f"model: {params['model']['backbone']} backbone, {n_params / 1e6:.2f} M parameters, "
-              f"{cats.num_classes} classes; {len(train_set)} training images from {', '.join(map(str, train_index))}",
-              file=trainer_log, flush=True)
-    return trainer.fit()

@@ -1,0 +1,97 @@
+"""What updates the weights: DINO's two parameter groups, AdamW and its kernel, and the EMA.
+
+Paper (Implementation Details) and DINO (``config/DINO/DINO_4scale.py``): AdamW, lr 1e-4, backbone
+1e-5 (parameters whose name contains ``backbone``), weight decay 1e-4 on all parameters.
+"""
+
+from __future__ import annotations
+
+import copy
+from typing import Any, Mapping
+
+import torch
+from torch import nn
+
+from ..io import ConfigError
+from .checkpoint import unwrap_model
+
+__all__ = ["build_param_groups", "OPTIMIZER_IMPLS", "build_adamw", "ModelEMA"]
+
+
+def build_param_groups(model: nn.Module, lr: float, lr_backbone: float, weight_decay: float) -> list[dict[str, Any]]:
+    """DINO's two groups ('default' param_dict_type): names containing ``backbone`` get ``lr_backbone``;
+    weight decay on every parameter. Frozen parameters (requires_grad False) are left out."""
+    main, backbone = [], []
+    for name, p in unwrap_model(model).named_parameters():
+        if not p.requires_grad:
+            continue
+        (backbone if "backbone" in name else main).append(p)
+    groups = [{"params": main, "lr": lr, "initial_lr": lr, "weight_decay": weight_decay, "name": "default"}]
+    if backbone:
+        groups.append({"params": backbone, "lr": lr_backbone, "initial_lr": lr_backbone,
+                       "weight_decay": weight_decay, "name": "backbone"})
+    return groups
+
+
+OPTIMIZER_IMPLS = ("auto", "fused", "foreach", "for_loop")
+
+
+def build_adamw(groups: list[dict[str, Any]], lr: float, weight_decay: float, impl: str = "auto") -> torch.optim.AdamW:
+    """AdamW over ``groups`` with the kernel ``impl`` (``train.optimizer_impl``).
+
+    All kernels compute the same update and differ only in rounding. ``fused`` (one kernel for
+    every tensor) takes about 2.5 ms against 18 ms for PyTorch's CPU default (``for_loop``) on the
+    tiny model's 227 tensors: its training step at batch 2 drops from about 215 to 191-197 ms
+    (``benchmarks/bench_train.py --batch 2 --set train.optimizer_impl=...``).
+    ``auto`` takes ``fused`` where this torch build and the parameters' device and dtype allow
+    it (CPU and CUDA in torch >= 2.4) and PyTorch's own default otherwise.
+    """
+    if impl not in OPTIMIZER_IMPLS:
+        raise ConfigError(f"train.optimizer_impl: {impl!r} is not allowed; allowed values: {', '.join(OPTIMIZER_IMPLS)}")
+    kwargs: dict[str, Any] = {"lr": lr, "weight_decay": weight_decay}
+    if impl == "foreach":
+        return torch.optim.AdamW(groups, foreach=True, **kwargs)
+    if impl == "for_loop":
+        return torch.optim.AdamW(groups, foreach=False, **kwargs)
+    try:
+        return torch.optim.AdamW(groups, fused=True, **kwargs)
+    except (RuntimeError, ValueError) as err:  # torch refuses fused for this device or dtype
+        if impl == "fused":
+            raise ConfigError(f"train.optimizer_impl: fused AdamW is not available here ({err}); "
+                              "use auto, foreach or for_loop") from err
+        return torch.optim.AdamW(groups, **kwargs)
+
+
+class ModelEMA:
+    """Exponential moving average of the weights (DINO's ``use_ema``, decay 0.9997).
+
+    The effective decay ramps as ``min(decay, (1 + n) / (10 + n))`` over the first updates so that
+    the average of a short run is not dominated by the random initialisation. Buffers are copied.
+    """
+
+    def __init__(self, model: nn.Module, decay: float = 0.9997) -> None:
+        self.decay = float(decay)
+        self.module = copy.deepcopy(unwrap_model(model)).eval()
+        for p in self.module.parameters():
+            p.requires_grad_(False)
+        self.updates = 0
+
+    @torch.no_grad()
+    def update(self, model: nn.Module) -> None:
+        self.updates += 1
+        d = min(self.decay, (1 + self.updates) / (10 + self.updates))
+        src = unwrap_model(model).state_dict()
+        for k, v in self.module.state_dict().items():
+            s = src[k].detach()
+            if v.dtype.is_floating_point:
+                v.mul_(d).add_(s.to(v.dtype), alpha=1 - d)
+            else:
+                v.copy_(s)
+
+    def state_dict(self) -> dict[str, Any]:
+        return {"decay": self.decay, "updates": self.updates, "module": self.module.state_dict()}
+
+    def load_state_dict(self, state: Mapping[str, Any]) -> None:
+        self.decay = float(state["decay"])
+        self.updates = int(state["updates"])
+        self.module.load_state_dict(state["module"])

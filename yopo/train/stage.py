@@ -1,0 +1,148 @@
+"""One training stage from params (the body of ``python -m yopo train``): the device, the data, the
+model and its init weights, the criterion, the held-out evaluator, resume or restart, then
+:meth:`yopo.train.engine.Trainer.fit`.
+
+Paper (Experimental Settings): joint training on CAMERA25 + REAL275 for 12 epochs; RFT fine-tunes
+the joint model on REAL275 for 12 more epochs (``finetune.*``, ``--finetune``); HouseCat6D uses lr
+2e-4 (the ``housecat6d`` variant).
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from pathlib import Path
+from typing import Any, Mapping, Sequence
+
+import torch
+from torch import nn
+
+from ..io import ConfigError
+from ..postprocess import PostprocessOptions
+from . import checkpoint as ckpt_mod
+from .checkpoint import CheckpointError
+from .distributed import DistInfo, barrier
+from .engine import Trainer, TrainResult, seed_everything
+from .held_out import HeldOutEvaluator
+from .settings import settings_from_params
+from .step import YopoStep
+
+__all__ = ["pick_device", "load_init_weights", "run_training"]
+
+
+def pick_device(requested: str | None, dist_info: DistInfo) -> torch.device:
+    """``cuda:LOCAL_RANK`` when CUDA is available (or requested), else CPU."""
+    if requested in (None, "auto"):
+        requested = "cuda" if torch.cuda.is_available() else "cpu"
+    if requested.startswith("cuda"):
+        if not torch.cuda.is_available():
+            raise ConfigError(f"--device {requested}: CUDA is not available on this machine")
+        return torch.device("cuda", dist_info.local_rank if requested == "cuda" else torch.device(requested).index)
+    return torch.device(requested)
+
+
+def load_init_weights(model: nn.Module, path: str | Path) -> None:
+    """Load an init file (``yopo init`` output, a joint ``model.pt``, a training checkpoint) strictly;
+    a mismatch raises :class:`CheckpointError` listing the first missing / unexpected / reshaped keys."""
+    sd = ckpt_mod.model_state_from_file(path)
+    own = model.state_dict()
+    missing = [k for k in own if k not in sd]
+    unexpected = [k for k in sd if k not in own]
+    reshaped = [f"{k} {tuple(sd[k].shape)} vs {tuple(v.shape)}" for k, v in own.items() if k in sd and sd[k].shape != v.shape]
+    if missing or unexpected or reshaped:
+        def head(xs: list[str]) -> str:
+            return ", ".join(xs[:5]) + (f" (+{len(xs) - 5} more)" if len(xs) > 5 else "")
+        raise CheckpointError(
+            f"{path}: does not fit the model built from params (missing {len(missing)}: {head(missing)}; "
+            f"unexpected {len(unexpected)}: {head(unexpected)}; shape mismatch {len(reshaped)}: {head(reshaped)}). "
+            "Build the init file with `python -m yopo init` for the same variant")
+    model.load_state_dict(sd)
+
+
+def run_training(params: Mapping[str, Any], train_index: Sequence[str], out: str | Path,
+                 val_index: str | None = None, init: str | Path | None = None, resume: bool = False,
+                 finetune: bool = False, device: str | None = None, log_stream: Any = None,
+                 restart_if_changed: bool = False) -> TrainResult:
+    """Train one stage from validated params (the body of ``python -m yopo train``).
+
+    Args:
+        params: from :func:`yopo.config.load_params` (variant applied).
+        train_index: index folders (or dataset names under ``results/index``) joined for training.
+        out: the run folder.
+        val_index: held-out index folder evaluated every ``train.eval_every_epochs`` epochs.
+        init: initial weights (``yopo init`` output or, for RFT, the joint stage's ``model.pt``).
+        resume: continue from ``<out>/checkpoints/last.pt`` when it exists (else start fresh).
+            Without it an existing checkpoint is an error, so a run is never overwritten by accident.
+            A checkpoint written with other params (:func:`yopo.train.checkpoint.params_differences`)
+            is refused, naming the keys, unless ``restart_if_changed``.
+        restart_if_changed: with ``resume``, move a checkpoint of other params (and the rest of the
+            folder) to ``<out>/superseded/<UTC time>/`` and train from the start (the Snakemake rules
+            pass it: a params.yaml edit re-runs the job, which must then train the edited configuration).
+        finetune: use ``finetune.*`` (epochs, lr, lr_drop_epochs) instead of ``train.*`` (RFT).
+    """
+    from ..categories import CATEGORY_SETS
+    from ..data.dataset import build_dataset, collate_fn
+    from ..model.yopo import build_model
+    from .distributed import init_distributed
+    from .losses import build_criterion
+
+    out = Path(out)
+    dist_info = init_distributed("cuda" if (device or "auto").startswith("cuda") or
+                                 (device in (None, "auto") and torch.cuda.is_available()) else "cpu")
+    dev = pick_device(device, dist_info)
+    settings = settings_from_params(params, finetune=finetune)
+    last = ckpt_mod.last_checkpoint(out)
+    if last is not None and not resume:
+        raise CheckpointError(f"{out}: holds a checkpoint ({last}); pass --resume to continue it, "
+                              "or choose another --out")
+    params_json = json.dumps({k: v for k, v in params.items() if not k.startswith("_")}, default=str)
+    last_ck = None
+    if last is not None:
+        # read once here (the params check must come before the init weights are loaded) and handed to load()
+        last_ck = ckpt_mod.load_checkpoint(last)
+        diff = ckpt_mod.resume_params_differences(last_ck.get("extra") or {},
+                                                  {"params_json": params_json, "finetune": finetune})
+        if diff and restart_if_changed:
+            barrier()  # every rank has read the checkpoint before it moves
+            if dist_info.is_main:
+                stamp = time.strftime("%Y%m%dT%H%M%SZ", time.gmtime())
+                moved = ckpt_mod.set_aside(out, stamp)
+                print(f"{out}: its run had other params ({', '.join(k for k, _, _ in diff[:8])}"
+                      f"{', ...' if len(diff) > 8 else ''}); moved it to {moved} and training from the start",
+                      file=log_stream, flush=True)
+            barrier()
+            last, last_ck = None, None
+        elif diff:
+            raise ckpt_mod.params_changed_error(last, diff)
+    if finetune and init is None and last is None:
+        raise ConfigError("--finetune needs --init (the joint stage's model.pt)")
+    train_set = build_dataset(list(train_index), dict(params), train=True)
+    cats = CATEGORY_SETS[train_set.category_set]
+    seed_everything(settings.seed)  # identical initial weights on every rank
+    model = build_model(params, cats.num_classes).to(dev)
+    if init is not None and last is None:
+        load_init_weights(model, init)
+    criterion = build_criterion(params, cats.num_classes).to(dev)
+    eval_fn = None
+    if val_index:
+        ev = params.get("evaluation", {})
+        val_set = build_dataset(val_index, dict(params), train=False)
+        eval_fn = HeldOutEvaluator(val_set, collate_fn, dev, protocol=ev.get("protocol", "nocs"),
+                                   options=PostprocessOptions.from_params(ev),
+                                   max_images=params["train"].get("eval_max_images"),
+                                   batch_size=settings.batch_size_per_gpu)
+    extra = {"variant": params.get("_variant", "base"), "finetune": bool(finetune),
+             "train_index": [str(p) for p in train_index], "val_index": str(val_index) if val_index else None,
+             "init": str(init) if init else None, "num_classes": cats.num_classes, "category_set": cats.name,
+             "params_json": params_json}
+    trainer = Trainer(model, YopoStep(criterion, dev), train_set, collate_fn, settings, out, dev, dist_info,
+                      eval_fn=eval_fn, extra_state=extra, log_stream=log_stream)
+    if last is not None:
+        trainer.load(last, checkpoint=last_ck)
+    if dist_info.is_main:
+        n_params = sum(p.numel() for p in model.parameters())
+        trainer_log = log_stream
+        print(f"model: {params['model']['backbone']} backbone, {n_params / 1e6:.2f} M parameters, "
+              f"{cats.num_classes} classes; {len(train_set)} training images from {', '.join(map(str, train_index))}",
+              file=trainer_log, flush=True)
+    return trainer.fit()
