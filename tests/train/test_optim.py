@@ -1,0 +1,58 @@
+"""DINO's parameter groups, the AdamW kernels and the EMA rule."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+from yopo.io import ConfigError
+from yopo.train.optim import ModelEMA, build_adamw, build_param_groups
+
+from .toy import ToyModel, flat_params
+
+
+def test_param_groups_backbone_rule():
+    m = ToyModel()
+    groups = build_param_groups(m, 1e-4, 1e-5, 1e-4)
+    by_name = {g["name"]: g for g in groups}
+    assert by_name["backbone"]["lr"] == 1e-5 and by_name["default"]["lr"] == 1e-4
+    assert all(g["weight_decay"] == 1e-4 for g in groups)
+    bb = {id(p) for p in m.backbone.parameters()}
+    assert {id(p) for p in by_name["backbone"]["params"]} == bb
+    every = [id(p) for g in groups for p in g["params"]]
+    assert sorted(every) == sorted(id(p) for p in m.parameters())  # each parameter exactly once
+    m.head.weight.requires_grad_(False)
+    assert sum(len(g["params"]) for g in build_param_groups(m, 1, 1, 0)) == len(list(m.parameters())) - 1
+
+def test_adamw_kernels_give_the_same_update():
+    """fused, foreach and for_loop AdamW (train.optimizer_impl) agree to float rounding, over the two
+    lr groups and several steps; auto picks the fused kernel on CPU; an unknown value names the key."""
+    results = {}
+    for impl in ("auto", "fused", "foreach", "for_loop"):
+        torch.manual_seed(0)
+        m = ToyModel()
+        opt = build_adamw(build_param_groups(m, 1e-2, 1e-3, 1e-4), 1e-2, 1e-4, impl)
+        assert bool(opt.defaults["fused"]) is (impl in ("auto", "fused"))
+        for step in range(5):
+            g = torch.Generator().manual_seed(step)
+            for p in m.parameters():
+                p.grad = torch.randn(p.shape, generator=g)
+            opt.step()
+        results[impl] = flat_params(m)
+    start = flat_params((torch.manual_seed(0), ToyModel())[1])
+    assert (results["for_loop"] - start).abs().max() > 1e-3  # the steps moved the weights
+    for impl in ("auto", "fused", "foreach"):
+        torch.testing.assert_close(results[impl], results["for_loop"], rtol=0, atol=1e-6)
+    with pytest.raises(ConfigError, match="train.optimizer_impl: 'adam'"):
+        build_adamw(build_param_groups(ToyModel(), 1, 1, 0), 1, 0, "adam")
+
+def test_ema_update_rule():
+    m = torch.nn.Linear(2, 1, bias=False)
+    with torch.no_grad():
+        m.weight.fill_(0.0)
+    ema = ModelEMA(m, decay=0.9)
+    with torch.no_grad():
+        m.weight.fill_(1.0)
+    ema.update(m)  # d = min(0.9, 2/11)
+    d = 2 / 11
+    assert torch.allclose(ema.module.weight, torch.full((1, 2), 1 - d))

@@ -1,0 +1,33 @@
+"""Stage settings from params (the paper's and the variants' knobs) and the derived accumulation."""
+
+from __future__ import annotations
+
+import pytest
+
+from yopo.config import load_params
+from yopo.io import ConfigError
+from yopo.train.settings import derive_accumulation, settings_from_params
+
+
+def test_derive_accumulation():
+    assert derive_accumulation(16, 4, 4) == 1   # the paper: 4 GPUs x 4
+    assert derive_accumulation(16, 2, 4) == 2
+    assert derive_accumulation(16, 4, 1) == 4
+    with pytest.raises(ConfigError, match=r"global_batch_size=16 .*batch_size_per_gpu=3 x 2"):
+        derive_accumulation(16, 3, 2)
+    with pytest.raises(ConfigError):
+        derive_accumulation(4, 4, 2)  # fewer images than one step of all processes
+
+def test_settings_from_params_and_tiny_variant():
+    p = load_params()
+    s = settings_from_params(p)
+    assert (s.lr, s.lr_backbone, s.weight_decay, s.clip_max_norm, s.epochs, list(s.lr_drop_epochs),
+            s.global_batch_size) == (1e-4, 1e-5, 1e-4, 0.1, 12, [11], 16)
+    ft = settings_from_params(load_params(overrides=["finetune.lr=5e-5", "finetune.epochs=3"]), finetune=True)
+    assert ft.lr == 5e-5 and ft.epochs == 3
+    hc = settings_from_params(load_params(variant="housecat6d"))
+    assert hc.lr == 2e-4  # paper: twice the NOCS learning rate
+    tiny = load_params(variant="tiny")
+    st = settings_from_params(tiny)
+    assert tiny["train"]["input_size"] == [320, 240] and st.max_minutes is not None and st.max_minutes <= 20
+    assert st.num_workers == 0 and s.num_workers == 2  # 2 CPU cores: no loader workers beside the compute threads
