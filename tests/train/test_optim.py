@@ -56,3 +56,46 @@ def test_ema_update_rule():
     ema.update(m)  # d = min(0.9, 2/11)
     d = 2 / 11
     assert torch.allclose(ema.module.weight, torch.full((1, 2), 1 - d))
+
+
+
+class SharedHeads(torch.nn.Module):
+    """Two references to one head, as DINO's decoder shares its box and class heads across layers
+    (the state dict then lists the same tensor under several keys)."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.trunk = torch.nn.Sequential(torch.nn.Linear(4, 8), torch.nn.BatchNorm1d(8))
+        head = torch.nn.Linear(8, 2)
+        self.heads = torch.nn.ModuleList([head, head])
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.heads[0](self.trunk(x))
+
+
+def test_ema_update_rule_every_tensor_once_bitwise():
+    """w = d w + (1 - d) s once per update on every float tensor, bitwise, buffers included, and
+    once, not once per state-dict key, on a shared head; integer buffers are copied."""
+    torch.manual_seed(0)
+    m = SharedHeads()
+    assert len(m.state_dict()) > len(list(m.parameters())) + len(list(m.buffers()))  # shared keys
+    ema = ModelEMA(m, decay=0.999)
+    ref = {k: v.clone() for k, v in ema.module.named_parameters()}
+    ref.update({k: v.clone() for k, v in ema.module.named_buffers()})
+    for n in range(1, 4):
+        with torch.no_grad():
+            for p in m.parameters():
+                p.add_(torch.randn_like(p))
+        m(torch.randn(16, 4))  # train mode: moves the BatchNorm running stats and its counter
+        ema.update(m)
+        d = min(0.999, (1 + n) / (10 + n))
+        for k, v in [*m.named_parameters(), *m.named_buffers()]:
+            if v.dtype.is_floating_point:
+                ref[k].mul_(d).add_(v.detach(), alpha=1 - d)
+            else:
+                ref[k].copy_(v)
+    got = ema.module.state_dict()
+    assert int(got["trunk.1.num_batches_tracked"]) == 3
+    assert ema.module.heads[0].weight is ema.module.heads[1].weight  # the copy keeps the sharing
+    for k, v in ref.items():
+        assert torch.equal(got[k], v), k

@@ -7,6 +7,7 @@ Paper (Implementation Details) and DINO (``config/DINO/DINO_4scale.py``): AdamW,
 from __future__ import annotations
 
 import copy
+import itertools
 from typing import Any, Mapping
 
 import torch
@@ -66,7 +67,10 @@ class ModelEMA:
     """Exponential moving average of the weights (DINO's ``use_ema``, decay 0.9997).
 
     The effective decay ramps as ``min(decay, (1 + n) / (10 + n))`` over the first updates so that
-    the average of a short run is not dominated by the random initialisation. Buffers are copied.
+    the average of a short run is not dominated by the random initialisation. Floating-point
+    buffers (BatchNorm statistics) are averaged like the weights, integer ones copied. Every tensor
+    is updated once per step, also one that the state dict lists under several keys (DINO's box and
+    class heads, shared by all decoder layers and listed by the model and by its decoder).
     """
 
     def __init__(self, model: nn.Module, decay: float = 0.9997) -> None:
@@ -80,13 +84,25 @@ class ModelEMA:
     def update(self, model: nn.Module) -> None:
         self.updates += 1
         d = min(self.decay, (1 + self.updates) / (10 + self.updates))
-        src = unwrap_model(model).state_dict()
-        for k, v in self.module.state_dict().items():
-            s = src[k].detach()
+        src = unwrap_model(model)
+        avg, new = [], []
+        # parameters() and buffers() yield a shared tensor once, where the state dict lists it under
+        # every key that reaches it (DINO's shared heads: twice per decoder layer, which would apply
+        # the decay that many times per step); the EMA module is a deep copy, so the orders pair up
+        pairs = itertools.chain(zip(self.module.parameters(), src.parameters(), strict=True),
+                                zip(self.module.buffers(), src.buffers(), strict=True))
+        for v, s in pairs:
+            s = s.detach()
             if v.dtype.is_floating_point:
-                v.mul_(d).add_(s.to(v.dtype), alpha=1 - d)
+                avg.append(v)
+                new.append(s.to(v.dtype))
             else:
                 v.copy_(s)
+        # one foreach call per op instead of two per tensor: the same arithmetic (w = d w + (1 - d) s,
+        # bitwise as the per-tensor ops), without ~2 x 270 small-op dispatches per step on CPU
+        if avg:
+            torch._foreach_mul_(avg, d)
+            torch._foreach_add_(avg, new, alpha=1 - d)
 
     def state_dict(self) -> dict[str, Any]:
         return {"decay": self.decay, "updates": self.updates, "module": self.module.state_dict()}
