@@ -58,7 +58,6 @@ def test_ema_update_rule():
     assert torch.allclose(ema.module.weight, torch.full((1, 2), 1 - d))
 
 
-
 class SharedHeads(torch.nn.Module):
     """Two references to one head, as DINO's decoder shares its box and class heads across layers
     (the state dict then lists the same tensor under several keys)."""

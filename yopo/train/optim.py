@@ -99,7 +99,7 @@ class ModelEMA:
             else:
                 v.copy_(s)
         # one foreach call per op instead of two per tensor: the same arithmetic (w = d w + (1 - d) s,
-        # bitwise as the per-tensor ops), without ~2 x 270 small-op dispatches per step on CPU
+        # bitwise as the per-tensor ops), without ~2 x 230 small-op dispatches per step on CPU (tiny)
         if avg:
             torch._foreach_mul_(avg, d)
             torch._foreach_add_(avg, new, alpha=1 - d)
