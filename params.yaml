@@ -110,6 +110,7 @@ train:
   lr_backbone: 1.0e-5
   weight_decay: 1.0e-4        # AdamW (decoupled): w *= 1 - lr x wd, which rounds to 1 in float32 while lr x wd < ~3e-8
   clip_max_norm: 0.1
+  adam_betas: [0.9, 0.999]    # AdamW's first and second moment decays (PyTorch's default, kept by DINO)
   optimizer_impl: auto        # AdamW kernel: auto (fused where torch has it: CPU, CUDA) | fused | foreach | for_loop;
                               # the same update with different rounding (fused on CPU: optimizer step 18 -> 2.5 ms, tiny step -10 %)
   lr_drop_epochs: [11]        # StepLR as DINO: x0.1 after epoch 11 of 12

@@ -46,6 +46,42 @@ def test_adamw_kernels_give_the_same_update():
     with pytest.raises(ConfigError, match="train.optimizer_impl: 'adam'"):
         build_adamw(build_param_groups(ToyModel(), 1, 1, 0), 1, 0, "adam")
 
+def test_adam_betas_follow_the_closed_form():
+    """train.adam_betas reaches AdamW: two steps on one weight equal Adam's update written out with
+    bias correction; betas outside [0, 1) name the key."""
+    lr, eps, grads = 0.1, 1e-8, (1.0, -3.0)
+
+    def by_hand(b1: float, b2: float) -> float:
+        w, m, v = 1.0, 0.0, 0.0
+        for t, g in enumerate(grads, start=1):
+            m, v = b1 * m + (1 - b1) * g, b2 * v + (1 - b2) * g * g
+            w -= lr * (m / (1 - b1 ** t)) / ((v / (1 - b2 ** t)) ** 0.5 + eps)
+        return w
+
+    for betas in ((0.5, 0.8), (0.9, 0.999)):
+        w = torch.nn.Parameter(torch.tensor([1.0], dtype=torch.float64))
+        opt = build_adamw([{"params": [w], "lr": lr, "weight_decay": 0.0}], lr, 0.0, "for_loop", betas=betas)
+        assert opt.param_groups[0]["betas"] == betas
+        for g in grads:
+            w.grad = torch.tensor([g], dtype=torch.float64)
+            opt.step()
+        assert w.item() == pytest.approx(by_hand(*betas), rel=1e-12)
+    assert abs(by_hand(0.5, 0.8) - by_hand(0.9, 0.999)) > 0.01  # the betas matter in this worked case
+    with pytest.raises(ConfigError, match="train.adam_betas"):
+        build_adamw(build_param_groups(ToyModel(), 1, 1, 0), 1, 0, "auto", betas=(0.9, 1.0))
+
+
+def test_adam_betas_from_params():
+    from yopo.config import load_params
+    from yopo.train.settings import settings_from_params
+
+    params = load_params()
+    assert settings_from_params(params).adam_betas == (0.9, 0.999)
+    params["train"]["adam_betas"] = [0.9, 0.99]
+    s = settings_from_params(params)
+    assert s.adam_betas == (0.9, 0.99) and s.to_dict()["adam_betas"] == [0.9, 0.99]
+
+
 def test_ema_update_rule():
     m = torch.nn.Linear(2, 1, bias=False)
     with torch.no_grad():

@@ -211,6 +211,12 @@ properties:
       lr_backbone: {$ref: "#/$defs/nonneg_number", default: 1.0e-5}
       weight_decay: {$ref: "#/$defs/nonneg_number", default: 1.0e-4}
       clip_max_norm: {$ref: "#/$defs/nonneg_number", default: 0.1}
+      adam_betas:
+        type: array
+        items: {type: number, minimum: 0, exclusiveMaximum: 1}
+        minItems: 2
+        maxItems: 2
+        default: [0.9, 0.999]
       optimizer_impl: {type: string, enum: [auto, fused, foreach, for_loop], default: auto}
       lr_drop_epochs: {$ref: "#/$defs/epochs_list", default: [11]}
       lr_gamma: {$ref: "#/$defs/pos_number", default: 0.1}

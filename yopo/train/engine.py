@@ -144,7 +144,7 @@ class Trainer:
         else:
             self.model = model
         self.optimizer = build_adamw(build_param_groups(model, settings.lr, settings.lr_backbone, settings.weight_decay),
-                                     settings.lr, settings.weight_decay, settings.optimizer_impl)
+                                     settings.lr, settings.weight_decay, settings.optimizer_impl, settings.adam_betas)
         self.scaler = torch.amp.GradScaler("cuda", enabled=self.use_amp and settings.amp_dtype == "float16")
         self.ema = ModelEMA(model, settings.ema_decay) if settings.ema_enabled else None
         self.dataset = SeededSampleDataset(train_set, settings.seed)

@@ -37,8 +37,10 @@ def build_param_groups(model: nn.Module, lr: float, lr_backbone: float, weight_d
 OPTIMIZER_IMPLS = ("auto", "fused", "foreach", "for_loop")
 
 
-def build_adamw(groups: list[dict[str, Any]], lr: float, weight_decay: float, impl: str = "auto") -> torch.optim.AdamW:
-    """AdamW over ``groups`` with the kernel ``impl`` (``train.optimizer_impl``).
+def build_adamw(groups: list[dict[str, Any]], lr: float, weight_decay: float, impl: str = "auto",
+                betas: tuple[float, float] = (0.9, 0.999)) -> torch.optim.AdamW:
+    """AdamW over ``groups`` with the kernel ``impl`` (``train.optimizer_impl``) and Adam's moment
+    decays ``betas`` (``train.adam_betas``; DINO keeps PyTorch's default 0.9, 0.999).
 
     All kernels compute the same update and differ only in rounding. ``fused`` (one kernel for
     every tensor) takes about 2.5 ms against 18 ms for PyTorch's CPU default (``for_loop``) on the
@@ -49,7 +51,10 @@ def build_adamw(groups: list[dict[str, Any]], lr: float, weight_decay: float, im
     """
     if impl not in OPTIMIZER_IMPLS:
         raise ConfigError(f"train.optimizer_impl: {impl!r} is not allowed; allowed values: {', '.join(OPTIMIZER_IMPLS)}")
-    kwargs: dict[str, Any] = {"lr": lr, "weight_decay": weight_decay}
+    beta1, beta2 = (float(b) for b in betas)
+    if not (0.0 <= beta1 < 1.0 and 0.0 <= beta2 < 1.0):
+        raise ConfigError(f"train.adam_betas: {list(betas)} must be two numbers in [0, 1)")
+    kwargs: dict[str, Any] = {"lr": lr, "weight_decay": weight_decay, "betas": (beta1, beta2)}
     if impl == "foreach":
         return torch.optim.AdamW(groups, foreach=True, **kwargs)
     if impl == "for_loop":

@@ -26,6 +26,7 @@ class TrainSettings:
     weight_decay: float = 1e-4
     clip_max_norm: float = 0.1
     optimizer_impl: str = "auto"            # AdamW kernel: auto | fused | foreach | for_loop (see build_adamw)
+    adam_betas: tuple[float, float] = (0.9, 0.999)  # AdamW's moment decays (PyTorch's and DINO's default)
     lr_schedule: str = "step"               # step (DINO) | cosine
     lr_drop_epochs: Sequence[int] = (11,)
     lr_gamma: float = 0.1
@@ -54,6 +55,7 @@ class TrainSettings:
     def to_dict(self) -> dict[str, Any]:
         d = asdict(self)
         d["lr_drop_epochs"] = list(self.lr_drop_epochs)
+        d["adam_betas"] = list(self.adam_betas)
         return d
 
 
@@ -64,6 +66,7 @@ def settings_from_params(params: Mapping[str, Any], finetune: bool = False) -> T
     s = TrainSettings(
         epochs=tr["epochs"], lr=tr["lr"], lr_backbone=tr["lr_backbone"], weight_decay=tr["weight_decay"],
         clip_max_norm=tr["clip_max_norm"], optimizer_impl=tr.get("optimizer_impl", "auto"),
+        adam_betas=tuple(float(b) for b in tr.get("adam_betas", (0.9, 0.999))),
         lr_schedule=tr.get("lr_schedule", "step"),
         lr_drop_epochs=tuple(tr["lr_drop_epochs"]), lr_gamma=tr["lr_gamma"], warmup_steps=tr.get("warmup_steps", 0),
         min_lr_ratio=tr.get("min_lr_ratio", 0.0),
