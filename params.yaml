@@ -128,8 +128,9 @@ train:
     exact_cut_boxes: true     # true: box of an object cut by a translation = box of its visible mask pixels
                               # (decodes the mask for those images); false: the shifted box clipped (DETR crop)
   amp_dtype: bfloat16         # bfloat16 (no grad scaler) | float16 (with a GradScaler)
-  lr_schedule: step           # step: DINO StepLR (lr_drop_epochs, lr_gamma) | cosine (to lr x min_lr_ratio)
-  min_lr_ratio: 0.0           # cosine only: final lr as a fraction of lr
+  lr_schedule: step           # step: DINO StepLR (lr_drop_epochs, lr_gamma) | cosine (to lr x min_lr_ratio) |
+                              # wsd: constant, then linear from the first of lr_drop_epochs to lr x min_lr_ratio at the end
+  min_lr_ratio: 0.0           # cosine and wsd: final lr as a fraction of lr
   warmup_steps: 0             # linear lr warm-up over the first optimizer steps (DINO: none)
   ema: {enabled: false, decay: 0.9997}   # DINO use_ema=False; model.pt holds the EMA weights when on
   checkpoint_every_steps: 500 # plus one at every epoch end (checkpoints/last.pt, atomic)

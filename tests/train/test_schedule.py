@@ -68,3 +68,22 @@ def test_warmup_and_cosine():
     assert all(c.factor(k) >= c.factor(k + 1) for k in range(100))
     with pytest.raises(ConfigError, match="lr_schedule"):
         LRSchedule("poly", 1, 1)
+
+
+def test_wsd_constant_then_linear_cooldown():
+    """wsd: the lr is constant until the first drop epoch, then falls linearly to min_lr_ratio at the
+    end; the cool-down's start is the first (and only) drop, also when a time budget drives it."""
+    s = LRSchedule("wsd", steps_per_epoch=10, total_steps=100, drop_epochs=[6, 8], min_lr_ratio=0.2, warmup_steps=2)
+    assert [s.factor(k) for k in (0, 1, 30, 59)] == [0.5, 1.0, 1.0, 1.0]
+    assert s.factor(60) == pytest.approx(1.0)
+    assert s.factor(80) == pytest.approx(0.6)  # half-way through the cool-down: 1 - 0.8 x 0.5
+    assert s.factor(100) == pytest.approx(0.2) and s.factor(150) == pytest.approx(0.2)
+    assert all(s.factor(k) >= s.factor(k + 1) for k in range(2, 100))
+    assert [s.drops_passed(k) for k in (59, 60, 99)] == [0, 1, 1]
+    assert s.factor(5, budget_progress=0.8) == pytest.approx(0.6)
+    assert s.drops_passed(0, budget_progress=0.7) == 1
+    with pytest.raises(ConfigError, match="'wsd'.*lr_drop_epochs"):
+        LRSchedule("wsd", 10, 100, drop_epochs=[])
+    params = load_params()
+    params["train"].update(lr_schedule="wsd", pose_loss_scale_before_drop=0.5)
+    assert settings_from_params(params).lr_schedule == "wsd"  # its cool-down start is a drop

@@ -1,7 +1,8 @@
 """Schedules as pure functions of the optimizer step, so that a resumed run applies exactly the
 learning rates and loss weights of an uninterrupted one.
 
-DINO's StepLR (12 epochs, lr x 0.1 after epoch 11) or a cosine, with an optional linear warm-up
+DINO's StepLR (12 epochs, lr x 0.1 after epoch 11), a cosine, or warm-up-stable-decay (a constant lr,
+then a linear cool-down from the first drop epoch to the end), each with an optional linear warm-up
 (:class:`LRSchedule`); the pose-loss warm-up of the CPU-sized model (:func:`pose_loss_factor`).
 """
 
@@ -14,7 +15,9 @@ import torch
 
 from ..io import ConfigError
 
-__all__ = ["LRSchedule", "pose_loss_factor"]
+__all__ = ["LR_SCHEDULES", "LRSchedule", "pose_loss_factor"]
+
+LR_SCHEDULES = ("step", "cosine", "wsd")
 
 
 def pose_loss_factor(step: int, warmup_steps: int, warmup_start: int = 0, scale_before_drop: float = 1.0,
@@ -37,13 +40,19 @@ class LRSchedule:
 
     ``step`` kind (DINO StepLR, stepped per epoch): factor = gamma ** (number of drop epochs <= epoch),
     epoch = step // steps_per_epoch. ``cosine``: half cosine from 1 to ``min_lr_ratio`` over the run.
-    Both are multiplied by a linear warm-up from 1/warmup to 1 over the first ``warmup_steps``.
+    ``wsd`` (warm-up-stable-decay): 1 until the first of ``drop_epochs``, then linear to
+    ``min_lr_ratio`` at the end of the run; that start counts as the first drop (:meth:`drops_passed`).
+    All are multiplied by a linear warm-up from 1/warmup to 1 over the first ``warmup_steps``.
     """
 
     def __init__(self, kind: str, steps_per_epoch: int, total_steps: int, drop_epochs: Sequence[int] = (),
                  gamma: float = 0.1, warmup_steps: int = 0, min_lr_ratio: float = 0.0) -> None:
-        if kind not in ("step", "cosine"):
-            raise ConfigError(f"train.lr_schedule: {kind!r} is not allowed; allowed values: 'step', 'cosine'")
+        if kind not in LR_SCHEDULES:
+            raise ConfigError(f"train.lr_schedule: {kind!r} is not allowed; allowed values: "
+                              + ", ".join(repr(k) for k in LR_SCHEDULES))
+        if kind == "wsd" and not drop_epochs:
+            raise ConfigError("train.lr_schedule: 'wsd' starts its cool-down at the first of train.lr_drop_epochs, "
+                              "which is empty; name the epoch (e.g. [9] of 12)")
         self.kind = kind
         self.steps_per_epoch = max(1, int(steps_per_epoch))
         self.total_steps = max(1, int(total_steps))
@@ -58,6 +67,11 @@ class LRSchedule:
         its budget still reaches its drops (the drop epochs become fractions of the run)."""
         if self.kind == "step":
             f = self.gamma ** self.drops_passed(step, budget_progress)
+        elif self.kind == "wsd":
+            start = self.drop_epochs[0] * self.steps_per_epoch / self.total_steps  # as a fraction of the run
+            progress = min(self._progress(step, budget_progress), 1.0)
+            done = 0.0 if progress < start else (progress - start) / max(1.0 - start, 1e-12)
+            f = 1.0 - (1.0 - self.min_lr_ratio) * min(done, 1.0)
         else:
             progress = min(self._progress(step, budget_progress), 1.0)
             f = self.min_lr_ratio + (1 - self.min_lr_ratio) * 0.5 * (1 + math.cos(math.pi * progress))
@@ -70,13 +84,15 @@ class LRSchedule:
         return progress if budget_progress is None else max(progress, float(budget_progress))
 
     def drops_passed(self, step: int, budget_progress: float | None = None) -> int:
-        """Number of lr drops before optimizer step ``step`` (always 0 for ``cosine``)."""
-        if self.kind != "step":
+        """Number of lr drops before optimizer step ``step`` (always 0 for ``cosine``; at most 1 for
+        ``wsd``: the start of its cool-down)."""
+        if self.kind == "cosine":
             return 0
         # drops when epoch = step // steps_per_epoch reaches e, i.e. progress >= e / epochs
         epochs = self.total_steps / self.steps_per_epoch
         progress = self._progress(step, budget_progress)
-        return sum(1 for e in self.drop_epochs if progress * epochs >= e - 1e-9)
+        drop_epochs = self.drop_epochs[:1] if self.kind == "wsd" else self.drop_epochs
+        return sum(1 for e in drop_epochs if progress * epochs >= e - 1e-9)
 
     def apply(self, optimizer: torch.optim.Optimizer, step: int, budget_progress: float | None = None) -> None:
         f = self.factor(step, budget_progress)

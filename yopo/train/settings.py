@@ -27,11 +27,11 @@ class TrainSettings:
     clip_max_norm: float = 0.1
     optimizer_impl: str = "auto"            # AdamW kernel: auto | fused | foreach | for_loop (see build_adamw)
     adam_betas: tuple[float, float] = (0.9, 0.999)  # AdamW's moment decays (PyTorch's and DINO's default)
-    lr_schedule: str = "step"               # step (DINO) | cosine
+    lr_schedule: str = "step"               # step (DINO) | cosine | wsd
     lr_drop_epochs: Sequence[int] = (11,)
     lr_gamma: float = 0.1
     warmup_steps: int = 0
-    min_lr_ratio: float = 0.0               # cosine floor as a fraction of the base lr
+    min_lr_ratio: float = 0.0               # cosine / wsd final lr as a fraction of the base lr
     global_batch_size: int = 16
     batch_size_per_gpu: int = 4
     amp: bool = True
@@ -93,10 +93,10 @@ def settings_from_params(params: Mapping[str, Any], finetune: bool = False) -> T
         s.pose_loss_warmup_steps = 0  # RFT starts from a model that already has its pose heads
         s.pose_loss_warmup_start = 0
         s.pose_loss_scale_before_drop = 1.0
-    if s.pose_loss_scale_before_drop != 1.0 and s.lr_schedule != "step":
+    if s.pose_loss_scale_before_drop != 1.0 and s.lr_schedule == "cosine":
         raise ConfigError(f"train.pose_loss_scale_before_drop={s.pose_loss_scale_before_drop}: it applies until the "
                           f"first lr drop, which train.lr_schedule={s.lr_schedule!r} does not have; use "
-                          "lr_schedule: step or set it to 1.0")
+                          "lr_schedule: step or wsd, or set it to 1.0")
     return s
 
 
