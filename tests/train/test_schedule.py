@@ -82,8 +82,8 @@ def test_wsd_constant_then_linear_cooldown():
     assert [s.drops_passed(k) for k in (59, 60, 99)] == [0, 1, 1]
     assert s.factor(5, budget_progress=0.8) == pytest.approx(0.6)
     assert s.drops_passed(0, budget_progress=0.7) == 1
-    with pytest.raises(ConfigError, match="'wsd'.*lr_drop_epochs"):
-        LRSchedule("wsd", 10, 100, drop_epochs=[])
+    constant = LRSchedule("wsd", 10, 100, drop_epochs=[])  # as step without drops (an RFT stage's [])
+    assert [constant.factor(k) for k in (0, 50, 99)] == [1.0, 1.0, 1.0] and constant.drops_passed(99) == 0
     params = load_params()
     params["train"].update(lr_schedule="wsd", pose_loss_scale_before_drop=0.5)
     assert settings_from_params(params).lr_schedule == "wsd"  # its cool-down start is a drop

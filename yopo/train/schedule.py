@@ -42,6 +42,8 @@ class LRSchedule:
     epoch = step // steps_per_epoch. ``cosine``: half cosine from 1 to ``min_lr_ratio`` over the run.
     ``wsd`` (warm-up-stable-decay): 1 until the first of ``drop_epochs``, then linear to
     ``min_lr_ratio`` at the end of the run; that start counts as the first drop (:meth:`drops_passed`).
+    Without drop epochs both ``step`` and ``wsd`` keep the lr constant (e.g. an RFT stage with
+    ``finetune.lr_drop_epochs: []``).
     All are multiplied by a linear warm-up from 1/warmup to 1 over the first ``warmup_steps``.
     """
 
@@ -50,9 +52,6 @@ class LRSchedule:
         if kind not in LR_SCHEDULES:
             raise ConfigError(f"train.lr_schedule: {kind!r} is not allowed; allowed values: "
                               + ", ".join(repr(k) for k in LR_SCHEDULES))
-        if kind == "wsd" and not drop_epochs:
-            raise ConfigError("train.lr_schedule: 'wsd' starts its cool-down at the first of train.lr_drop_epochs, "
-                              "which is empty; name the epoch (e.g. [9] of 12)")
         self.kind = kind
         self.steps_per_epoch = max(1, int(steps_per_epoch))
         self.total_steps = max(1, int(total_steps))
@@ -67,6 +66,8 @@ class LRSchedule:
         its budget still reaches its drops (the drop epochs become fractions of the run)."""
         if self.kind == "step":
             f = self.gamma ** self.drops_passed(step, budget_progress)
+        elif self.kind == "wsd" and not self.drop_epochs:
+            f = 1.0
         elif self.kind == "wsd":
             start = self.drop_epochs[0] * self.steps_per_epoch / self.total_steps  # as a fraction of the run
             progress = min(self._progress(step, budget_progress), 1.0)
