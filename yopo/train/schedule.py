@@ -66,13 +66,13 @@ class LRSchedule:
         its budget still reaches its drops (the drop epochs become fractions of the run)."""
         if self.kind == "step":
             f = self.gamma ** self.drops_passed(step, budget_progress)
-        elif self.kind == "wsd" and not self.drop_epochs:
-            f = 1.0
         elif self.kind == "wsd":
-            start = self.drop_epochs[0] * self.steps_per_epoch / self.total_steps  # as a fraction of the run
-            progress = min(self._progress(step, budget_progress), 1.0)
-            done = 0.0 if progress < start else (progress - start) / max(1.0 - start, 1e-12)
-            f = 1.0 - (1.0 - self.min_lr_ratio) * min(done, 1.0)
+            f = 1.0
+            if self.drops_passed(step, budget_progress):  # the cool-down has begun (never without drop epochs)
+                start = self.drop_epochs[0] * self.steps_per_epoch / self.total_steps  # as a fraction of the run
+                progress = min(self._progress(step, budget_progress), 1.0)
+                done = max(0.0, (progress - start) / max(1.0 - start, 1e-12))
+                f = 1.0 - (1.0 - self.min_lr_ratio) * min(done, 1.0)
         else:
             progress = min(self._progress(step, budget_progress), 1.0)
             f = self.min_lr_ratio + (1 - self.min_lr_ratio) * 0.5 * (1 + math.cos(math.pi * progress))
