@@ -42,6 +42,9 @@ data:
   loader:
     box_source: direct        # direct: 2D box from the mask | projected: box of the projected 3D cuboid (Table 6)
     num_workers: 2
+    cache_gb: 0               # keep decoded images in memory after their first read, up to this many GB
+                              # (0: off; 0.92 MB per 640x480 image); same batches, fewer PNG decodes;
+                              # needs num_workers: 0 (the cache lives in the process that reads)
 
 # ----------------------------------------------------------------------------- model
 model:
@@ -231,8 +234,10 @@ variants:
               checkpoint_every_steps: 100, log_every_steps: 10, eval_every_epochs: 10}
       # load in the training process: on 2 cores, loader workers take CPU from the 2 compute threads (about
       # 1.2x the steps per minute without them, benchmarks/bench_loader_contention.py); the batches are the
-      # same either way (per-sample seeded augmentation), so only the speed changes
-      data: {loader: {num_workers: 0}}
+      # same either way (per-sample seeded augmentation), so only the speed changes. Keep decoded images in
+      # memory (the demo's 800 take about 1 GB with their masks): from the second epoch on a sample costs
+      # 1.6 instead of 9.7 ms, the same batches again
+      data: {loader: {num_workers: 0, cache_gb: 2}}
   swinl:
     description: Swin-L backbone (workflow backbone wildcard swinl; paper's YOPO Swin-L)
     overrides:

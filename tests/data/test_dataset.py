@@ -125,3 +125,64 @@ def test_image_is_rgb_imagenet_normalised(indices):
     rgb = cv2.cvtColor(cv2.imread(ds.indices[0][0].image_path), cv2.COLOR_BGR2RGB).astype(np.float32) / 255
     ref = (rgb - IMAGENET_MEAN) / IMAGENET_STD
     assert np.abs(img.numpy() - ref.transpose(2, 0, 1)).max() < 1e-5
+
+
+def test_decoded_cache_budget_and_read_only():
+    from yopo.data.dataset import DecodedCache
+
+    loads = []
+
+    def load(key):
+        def f():
+            loads.append(key)
+            return np.zeros((10, 10), np.uint8)
+        return f
+
+    cache = DecodedCache(max_bytes=250)  # two 100-byte arrays fit, a third does not
+    for key in ("a", "b", "c", "a", "b", "c"):
+        cache.get(key, load(key))
+    assert loads == ["a", "b", "c", "c"] and len(cache) == 2 and cache.nbytes == 200
+    with pytest.raises(ValueError):
+        cache.get("a", load("a"))[0, 0] = 1  # a transform may not write into a cached image
+
+
+def test_image_cache_gives_the_same_samples_and_stops_decoding(indices, monkeypatch):
+    import cv2
+
+    p = copy.deepcopy(PARAMS)
+    p["train"]["augment"]["max_translate_px"] = 200  # cut boxes are common: instance masks get decoded too
+    p["train"]["input_size"] = [320, 240]
+    cached_p = copy.deepcopy(p)
+    cached_p["data"]["loader"]["cache_gb"] = 1.0
+    names = [str(indices / "camera_train"), str(indices / "real_test")]
+    plain, cached = build_dataset(names, p, train=True), build_dataset(names, cached_p, train=True)
+    assert plain.cache is None
+    reads = []
+    real_imread = cv2.imread
+    monkeypatch.setattr(cv2, "imread", lambda *a, **k: reads.append(str(a[0])) or real_imread(*a, **k))
+    cached_reads = []
+    for epoch in range(4):
+        plain.set_epoch(epoch)
+        cached.set_epoch(epoch)
+        for i in range(len(plain)):
+            a, ta = plain[i]
+            n_before = len(reads)
+            b, tb = cached[i]
+            cached_reads += reads[n_before:]
+            assert torch.equal(a, b), (epoch, i)
+            for key in ("labels", "boxes", "R", "t", "K", "center2d", "depth"):
+                assert torch.equal(ta[key], tb[key]), (epoch, i, key)
+    images = {ds_ix[j].image_path for ds_ix in cached.indices for j in range(len(ds_ix))}
+    masks = set(cached_reads) - images
+    assert images <= set(cached_reads) and masks                    # images and some cut-box masks were read
+    assert len(cached_reads) == len(set(cached_reads))              # each file once: later reads hit the cache
+    assert len(cached.cache) == len(images) + len(masks)
+    assert len(reads) - len(cached_reads) > len(cached_reads)       # the plain dataset decodes every epoch
+    # held out (no augmentation, no resize): the read-only cached image itself goes to normalise
+    ev_p = copy.deepcopy(cached_p)
+    ev_p["train"]["input_size"] = None
+    ev_plain, ev_cached = build_dataset(names, PARAMS, train=False), build_dataset(names, ev_p, train=False)
+    for _ in range(2):
+        for i in range(len(ev_plain)):
+            assert torch.equal(ev_plain[i][0], ev_cached[i][0])
+    assert len(ev_cached.cache) == len(ev_cached)

@@ -31,3 +31,14 @@ def test_settings_from_params_and_tiny_variant():
     st = settings_from_params(tiny)
     assert tiny["train"]["input_size"] == [320, 240] and st.max_minutes is not None and st.max_minutes <= 20
     assert st.num_workers == 0 and s.num_workers == 2  # 2 CPU cores: no loader workers beside the compute threads
+    assert tiny["data"]["loader"]["cache_gb"] > 0 and p["data"]["loader"]["cache_gb"] == 0  # 275K CAMERA25 images
+
+
+
+def test_image_cache_needs_loading_in_the_training_process():
+    ok = settings_from_params(load_params(overrides=["data.loader.cache_gb=2", "data.loader.num_workers=0"]))
+    assert ok.num_workers == 0
+    with pytest.raises(ConfigError, match=r"data\.loader\.cache_gb=2\.0 needs data\.loader\.num_workers: 0 \(it is 2\)"):
+        settings_from_params(load_params(overrides=["data.loader.cache_gb=2"]))
+    with pytest.raises(ConfigError, match=r"data\.loader\.cache_gb"):
+        load_params(overrides=["data.loader.cache_gb=-1"])

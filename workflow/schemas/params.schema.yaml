@@ -88,6 +88,7 @@ properties:
         properties:
           box_source: {enum: [direct, projected], default: direct}
           num_workers: {$ref: "#/$defs/nonneg_int", default: 2}
+          cache_gb: {$ref: "#/$defs/nonneg_number", default: 0}
 
   model:
     type: object

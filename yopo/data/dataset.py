@@ -32,6 +32,15 @@ index folders form one dataset by **concatenation** (CAMERA25 train then REAL275
 epoch; :meth:`YopoDataset.sampler` ([3, 1]) gives such a ``WeightedRandomSampler`` for anyone who
 wants SPD's mixing instead (the training engine uses the plain concatenation). All indices of one dataset must share a category set.
 
+Decoded-image cache (``data.loader.cache_gb``): a training run reads every image once per epoch,
+and at tiny's 320x240 the PNG decode of the 640x480 original is about 70 % of the loader's time
+per image. With a budget above 0 each decoded image (and each instance mask decoded for a
+border-cut box) stays in memory after its first read, until the budget is used up; later reads
+decode again. The cached arrays are read-only and every transform makes a new array, so the
+batches are the same with the cache as without it (a test checks this). The cache lives in the
+process that reads the images, so it needs ``data.loader.num_workers: 0`` (checked by the
+training settings).
+
 Augmentation randomness: each call draws from a fresh generator seeded by (``seed``, epoch
 counter, index), so results do not depend on the worker that serves the item; call
 :meth:`set_epoch` each epoch for new draws.
@@ -41,7 +50,7 @@ from __future__ import annotations
 
 import os
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any, Callable, Sequence
 
 import cv2
 import numpy as np
@@ -89,6 +98,40 @@ def normalise(image: np.ndarray, bgr: bool = False) -> torch.Tensor:
     return torch.from_numpy(out)
 
 
+class DecodedCache:
+    """Decoded arrays kept after their first read, up to ``max_bytes``; past the budget, reads decode again.
+
+    Cached arrays are made read-only, so a transform that wrote into its input would fail loudly
+    instead of corrupting later epochs.
+    """
+
+    def __init__(self, max_bytes: int) -> None:
+        self.max_bytes = int(max_bytes)
+        self.nbytes = 0
+        self._arrays: dict[str, np.ndarray] = {}
+
+    def __len__(self) -> int:
+        return len(self._arrays)
+
+    def get(self, key: str, load: Callable[[], np.ndarray]) -> np.ndarray:
+        """The array cached under ``key``, or ``load()`` (cached if it still fits the budget)."""
+        arr = self._arrays.get(key)
+        if arr is None:
+            arr = load()
+            if self.nbytes + arr.nbytes <= self.max_bytes:
+                arr.setflags(write=False)
+                self._arrays[key] = arr
+                self.nbytes += arr.nbytes
+        return arr
+
+
+def _mask_to_cache(path: str) -> np.ndarray:
+    """:func:`load_mask`, as uint8 where the ids fit (a quarter of int32's memory in the cache; the
+    transforms only compare ids, so the boxes are the same)."""
+    m = load_mask(path)
+    return m.astype(np.uint8) if m.size and m.min() >= 0 and m.max() <= 255 else m
+
+
 def _cxcywh_norm(b: np.ndarray, W: int, H: int) -> np.ndarray:
     b = b.copy()
     b[:, 0::2] = b[:, 0::2].clip(0, W)
@@ -121,6 +164,10 @@ class YopoDataset(Dataset):
         self.input_size: tuple[int, int] | None = tuple(size) if size else None  # (W, H)
         self.seed = int(params.get("seed", 0))
         self.epoch = 0
+        cache_gb = float(loader.get("cache_gb", 0.0))
+        if cache_gb < 0:
+            raise DataError(f"data.loader.cache_gb: {cache_gb} must be >= 0 (0: no cache)")
+        self.cache: DecodedCache | None = DecodedCache(int(cache_gb * 1e9)) if cache_gb > 0 else None
         self._offsets = np.cumsum([0] + [len(ix) for ix in self.indices])
 
     def __len__(self) -> int:
@@ -155,7 +202,7 @@ class YopoDataset(Dataset):
     def __getitem__(self, i: int) -> tuple[torch.Tensor, dict[str, Any]]:
         ix, j = self.locate(int(i))
         rec = ix[j]
-        image = read_bgr(rec.image_path)  # channel order is irrelevant to the transforms; normalise swaps
+        image = self._read_image(rec.image_path)  # channel order is irrelevant to the transforms; normalise swaps
         if image.shape[:2] != (rec.height, rec.width):
             raise DataError(f"{rec.image_path}: image is {image.shape[1]}x{image.shape[0]}, "
                             f"index {ix.path} says {rec.width}x{rec.height}")
@@ -165,11 +212,17 @@ class YopoDataset(Dataset):
         keep = np.arange(len(rec))
         if self.train:
             rng = np.random.default_rng([self.seed, self.epoch, int(i)])
-            loader = (lambda: load_mask(rec.mask_path)) if rec.mask_path else None
+            loader = (lambda: self._read_mask(rec.mask_path)) if rec.mask_path else None
             s, keep = augment(s, self.augment_cfg, rng, mask_loader=loader)
         if self.input_size is not None:
             s = resize(s, *self.input_size)
         return normalise(s.image, bgr=True), self._target(rec.image_id, s, rec.symmetric[keep], rec.handle_visible[keep])
+
+    def _read_image(self, path: str) -> np.ndarray:
+        return read_bgr(path) if self.cache is None else self.cache.get(path, lambda: read_bgr(path))
+
+    def _read_mask(self, path: str) -> np.ndarray:
+        return load_mask(path) if self.cache is None else self.cache.get(path, lambda: _mask_to_cache(path))
 
     def _target(self, image_id: str, s: Sample, symmetric: np.ndarray, handle: np.ndarray) -> dict[str, Any]:
         W, H = s.width, s.height

@@ -93,6 +93,11 @@ def settings_from_params(params: Mapping[str, Any], finetune: bool = False) -> T
         s.pose_loss_warmup_steps = 0  # RFT starts from a model that already has its pose heads
         s.pose_loss_warmup_start = 0
         s.pose_loss_scale_before_drop = 1.0
+    cache_gb = float(params.get("data", {}).get("loader", {}).get("cache_gb", 0.0))
+    if cache_gb > 0 and s.num_workers > 0:
+        raise ConfigError(f"data.loader.cache_gb={cache_gb} needs data.loader.num_workers: 0 (it is "
+                          f"{s.num_workers}): each loader worker would fill its own copy and lose it at the end of "
+                          "every epoch")
     if s.pose_loss_scale_before_drop != 1.0 and s.lr_schedule == "cosine":
         raise ConfigError(f"train.pose_loss_scale_before_drop={s.pose_loss_scale_before_drop}: it applies until the "
                           f"first lr drop, which train.lr_schedule={s.lr_schedule!r} does not have; use "
