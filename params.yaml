@@ -42,7 +42,7 @@ data:
   loader:
     box_source: direct        # direct: 2D box from the mask | projected: box of the projected 3D cuboid (Table 6)
     num_workers: 2
-    cache_gb: 0               # keep decoded images in memory after their first read, up to this many GB
+    cache_gb: 0               # keep decoded training images in memory after their first read, up to this many GB
                               # (0: off; 0.92 MB per 640x480 image); same batches, fewer PNG decodes;
                               # needs num_workers: 0 (the cache lives in the process that reads)
 

@@ -178,11 +178,14 @@ def test_image_cache_gives_the_same_samples_and_stops_decoding(indices, monkeypa
     assert len(cached_reads) == len(set(cached_reads))              # each file once: later reads hit the cache
     assert len(cached.cache) == len(images) + len(masks)
     assert len(reads) - len(cached_reads) > len(cached_reads)       # the plain dataset decodes every epoch
-    # held out (no augmentation, no resize): the read-only cached image itself goes to normalise
-    ev_p = copy.deepcopy(cached_p)
-    ev_p["train"]["input_size"] = None
-    ev_plain, ev_cached = build_dataset(names, PARAMS, train=False), build_dataset(names, ev_p, train=False)
+    # no augmentation, no resize: the read-only cached image itself goes to normalise
+    raw_p = copy.deepcopy(cached_p)
+    raw_p["train"]["input_size"] = None
+    raw_p["train"]["augment"]["enabled"] = False
+    raw_plain = build_dataset(names, {**raw_p, "data": PARAMS["data"]}, train=True)
+    raw_cached = build_dataset(names, raw_p, train=True)
     for _ in range(2):
-        for i in range(len(ev_plain)):
-            assert torch.equal(ev_plain[i][0], ev_cached[i][0])
-    assert len(ev_cached.cache) == len(ev_cached)
+        for i in range(len(raw_plain)):
+            assert torch.equal(raw_plain[i][0], raw_cached[i][0])
+    assert len(raw_cached.cache) == len(raw_cached)
+    assert build_dataset(names, cached_p, train=False).cache is None  # held-out sets are not cached

@@ -32,7 +32,7 @@ index folders form one dataset by **concatenation** (CAMERA25 train then REAL275
 epoch; :meth:`YopoDataset.sampler` ([3, 1]) gives such a ``WeightedRandomSampler`` for anyone who
 wants SPD's mixing instead (the training engine uses the plain concatenation). All indices of one dataset must share a category set.
 
-Decoded-image cache (``data.loader.cache_gb``): a training run reads every image once per epoch,
+Decoded-image cache (``data.loader.cache_gb``, training datasets only): a training run reads every image once per epoch,
 and at tiny's 320x240 the PNG decode of the 640x480 original is about 70 % of the loader's time
 per image. With a budget above 0 each decoded image (and each instance mask decoded for a
 border-cut box) stays in memory after its first read, until the budget is used up; later reads
@@ -167,7 +167,9 @@ class YopoDataset(Dataset):
         cache_gb = float(loader.get("cache_gb", 0.0))
         if cache_gb < 0:
             raise DataError(f"data.loader.cache_gb: {cache_gb} must be >= 0 (0: no cache)")
-        self.cache: DecodedCache | None = DecodedCache(int(cache_gb * 1e9)) if cache_gb > 0 else None
+        # training sets only: a held-out evaluation is outside the training budget, and a second cache
+        # would double the memory the key promises
+        self.cache: DecodedCache | None = DecodedCache(int(cache_gb * 1e9)) if cache_gb > 0 and self.train else None
         self._offsets = np.cumsum([0] + [len(ix) for ix in self.indices])
 
     def __len__(self) -> int:

@@ -130,7 +130,8 @@ def model_state_from_file(path: str | Path) -> dict[str, torch.Tensor]:
 
 # Params that may differ between a run and its resumption: they change how often a run logs,
 # checkpoints and evaluates, where it runs (world size: the global batch is checked separately),
-# how it loads its images (workers, cache) or how its data files are made (that reaches a run through its index), not what it computes.
+# how it loads its images (workers, cache) or how its data files are made (that reaches a run
+# through its index), not what it computes.
 RESUME_FREE_PARAMS = (
     "train.log_every_steps", "train.checkpoint_every_steps", "train.eval_every_epochs", "train.optimizer_impl",
     "train.eval_every_steps", "train.eval_max_images", "train.dvclive", "data.loader.num_workers",
