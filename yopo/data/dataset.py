@@ -32,9 +32,9 @@ index folders form one dataset by **concatenation** (CAMERA25 train then REAL275
 epoch; :meth:`YopoDataset.sampler` ([3, 1]) gives such a ``WeightedRandomSampler`` for anyone who
 wants SPD's mixing instead (the training engine uses the plain concatenation). All indices of one dataset must share a category set.
 
-Decoded-image cache (``data.loader.cache_gb``, training datasets only): a training run reads every image once per epoch,
-and at tiny's 320x240 the PNG decode of the 640x480 original is about 70 % of the loader's time
-per image. With a budget above 0 each decoded image (and each instance mask decoded for a
+Decoded-image cache (``data.loader.cache_gb``, training datasets only): a training run reads every
+image once per epoch, and at tiny's 320x240 the PNG decode of the 640x480 original is about 70 %
+of the loader's time per image. With a budget above 0 each decoded image (and each instance mask decoded for a
 border-cut box) stays in memory after its first read, until the budget is used up; later reads
 decode again. The cached arrays are read-only and every transform makes a new array, so the
 batches are the same with the cache as without it (a test checks this). The cache lives in the

@@ -72,7 +72,7 @@ class LRSchedule:
                 start = self.drop_epochs[0] * self.steps_per_epoch / self.total_steps  # as a fraction of the run
                 progress = min(self._progress(step, budget_progress), 1.0)
                 done = max(0.0, (progress - start) / max(1.0 - start, 1e-12))
-                f = 1.0 - (1.0 - self.min_lr_ratio) * min(done, 1.0)
+                f = 1.0 - (1.0 - self.min_lr_ratio) * done  # done <= 1: progress is capped at 1
         else:
             progress = min(self._progress(step, budget_progress), 1.0)
             f = self.min_lr_ratio + (1 - self.min_lr_ratio) * 0.5 * (1 + math.cos(math.pi * progress))
