@@ -34,7 +34,6 @@ def test_settings_from_params_and_tiny_variant():
     assert tiny["data"]["loader"]["cache_gb"] > 0 and p["data"]["loader"]["cache_gb"] == 0  # 275K CAMERA25 images
 
 
-
 def test_image_cache_needs_loading_in_the_training_process():
     ok = settings_from_params(load_params(overrides=["data.loader.cache_gb=2", "data.loader.num_workers=0"]))
     assert ok.num_workers == 0
