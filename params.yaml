@@ -253,6 +253,14 @@ variants:
       train: {max_minutes: 15}
       # RFT continues at the dropped lr on the REAL-like images only
       finetune: {epochs: 1, lr: 2.0e-5, lr_backbone: 2.0e-5, lr_drop_epochs: []}
+  tiny_batch4:
+    description: "Batch 4 for tiny (apply after it: tiny+tiny_batch4); for longer runs on hosts where it buys images/s, not the demo default; docs/tiny_model.md, batch section"
+    overrides:
+      # Adam's square-root rule for the lr (sqrt(2) x tiny's 2e-4) and tiny's warm-ups kept in images, not
+      # steps (half the steps at twice the batch). Where it makes 1.16-1.37x tiny's images/s on 2 cores it
+      # is 2.5-7 points of IoU25 / 10cm ahead in 20- and 60-minute joint runs, and level in the demo
+      train: {batch_size_per_gpu: 4, global_batch_size: 4, lr: 2.8e-4, lr_backbone: 2.8e-4, warmup_steps: 25,
+              pose_loss_warmup_start: 500, pose_loss_warmup_steps: 500}
   # ------------------------------------------------------------------- paper ablations (Tables 3-7)
   # One variant per table row (model II, issue 6). Every variant sets all the row's switches explicitly:
   #   BC = model.pose_head.box_conditioning, Aug = train.augment.enabled, CW = model.pose_head.class_wise,

@@ -87,6 +87,21 @@ def test_overrides_and_variant_merge():
     assert params["_variant"] == "tiny"
 
 
+def test_tiny_batch4_keeps_tinys_schedule_in_images():
+    # batch 4 is tiny at twice the batch: the warm-ups count the same images and Adam's square-root
+    # rule scales the lr, so an edit of tiny's schedule that is not carried over fails here
+    tiny, b4 = load_params(variant="tiny")["train"], load_params(variant="tiny+tiny_batch4")["train"]
+    ratio = b4["global_batch_size"] / tiny["global_batch_size"]
+    assert ratio == 2 and b4["batch_size_per_gpu"] == b4["global_batch_size"]
+    for key in ("warmup_steps", "pose_loss_warmup_start", "pose_loss_warmup_steps"):
+        assert b4[key] * ratio == tiny[key], key
+    for key in ("lr", "lr_backbone"):
+        assert b4[key] == pytest.approx(tiny[key] * ratio ** 0.5, rel=0.02), key  # sqrt(2) rounded to 1.4
+    changed = {k for k in tiny if tiny[k] != b4[k]}
+    assert changed == {"global_batch_size", "batch_size_per_gpu", "warmup_steps", "pose_loss_warmup_start",
+                       "pose_loss_warmup_steps", "lr", "lr_backbone"}
+
+
 def test_deep_merge_does_not_mutate_base():
     base = {"a": {"b": 1, "c": 2}}
     out = deep_merge(base, {"a": {"b": 5}})
