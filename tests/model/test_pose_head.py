@@ -223,6 +223,36 @@ def test_model_outputs_pose_at_every_stage_and_grads_reach_every_branch():
         assert prm.grad is not None and float(prm.grad.abs().sum()) > 0, name
 
 
+@pytest.mark.parametrize("share_heads", [True, False])
+def test_each_layer_gets_its_own_heads_outputs(share_heads):
+    """The heads run once on all decoder layers stacked: every layer's outputs must be those of
+    the heads applied to that layer alone (and each image's own K and size must be used)."""
+    from yopo.model.denoising import split_dn
+
+    p = _tiny_params()
+    p["model"]["share_heads"] = share_heads
+    model = build_model(p, num_classes=6).train()
+    for mlp in (model.pose_head.center, model.pose_head.depth, model.pose_head.rot, model.pose_head.size):
+        torch.nn.init.normal_(mlp.layers[-1].weight, std=0.05)
+    images, masks, K, targets = _batch()
+    sizes = image_sizes_from_masks(masks)
+    out = model(images, masks, K, sizes, targets)
+    dn_meta = out["dn_meta"]
+    n_layers = len(out["hs"])
+    for l, h in enumerate(out["hs"]):
+        last = l == n_layers - 1
+        stage = out if last else out["aux_outputs"][l]
+        dn_stage = dn_meta["output_known_lbs_bboxes"] if last else dn_meta["output_known_lbs_bboxes"]["aux_outputs"][l]
+        logits = model.class_embed[l](h)
+        assert torch.allclose(split_dn(logits, dn_meta)[1], stage["pred_logits"], atol=1e-6)
+        assert torch.allclose(split_dn(logits, dn_meta)[0], dn_stage["pred_logits"], atol=1e-6)
+        alone = model.pose_head(h, out["layer_boxes"][l], K, sizes)
+        for k, v in alone.items():
+            dn_part, match_part = split_dn(v, dn_meta)
+            assert torch.allclose(match_part, stage[k], atol=1e-6), (l, k)
+            assert torch.allclose(dn_part, dn_stage[k], atol=1e-6), (l, k)
+
+
 def test_pose_head_disabled_is_plain_dino():
     p = _tiny_params(enabled=False)
     model = build_model(p, num_classes=91).eval()

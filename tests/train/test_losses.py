@@ -216,3 +216,63 @@ def test_no_dn_in_batch_fills_zeros_and_empty_images():
     out_none = _perfect_stage(tg_none, 4, rng)
     ld0 = crit(out_none, tg_none)
     assert all(torch.isfinite(v) for v in ld0.values())
+
+
+def _reference_stage_terms(stage, targets, indices, norm, alpha=0.25, gamma=2.0):
+    """One stage's terms written out pair by pair, independently of SetCriterion's batching."""
+    from yopo.geometry.boxes import box_cxcywh_to_xyxy, elementwise_generalized_box_iou
+    from yopo.geometry.rotations import symmetric_geodesic_angle
+
+    onehot = torch.zeros_like(stage["pred_logits"])
+    sums = dict.fromkeys(["loss_bbox", "loss_giou", "loss_center2d", "loss_depth", "loss_rot", "loss_scale"], 0.0)
+    for b, (src, tgt) in enumerate(indices):
+        tg = targets[b]
+        for q, j in zip(src.tolist(), tgt.tolist()):
+            c = int(tg["labels"][j])
+            onehot[b, q, c] = 1.0
+            pb, gb = stage["pred_boxes"][b, q], tg["boxes"][j]
+            sums["loss_bbox"] += float((pb - gb).abs().sum())
+            sums["loss_giou"] += 1 - float(elementwise_generalized_box_iou(box_cxcywh_to_xyxy(pb[None]), box_cxcywh_to_xyxy(gb[None]))[0])
+            sums["loss_center2d"] += float((stage["pred_center"][b, q] - tg["center2d"][j]).abs().sum())
+            sums["loss_depth"] += float((stage["pred_depth"][b, q] - tg["depth"][j]) ** 2)
+            R = stage["pred_rot"][b, q, c]
+            sums["loss_rot"] += float(symmetric_geodesic_angle(R[None], tg["R"][j][None], tg["symmetric"][j][None])[0])
+            sums["loss_scale"] += float(((stage["pred_size"][b, q, c] - tg["size"][j]) ** 2).sum())
+    out = {k: v / norm for k, v in sums.items()}
+    out["loss_ce"] = float(sigmoid_focal_loss(stage["pred_logits"], onehot, norm, alpha, gamma))
+    return out
+
+
+def test_stages_computed_together_equal_each_stage_alone():
+    """SetCriterion stacks the stages that share a query count and computes every term once over
+    all their matched pairs; each stage's terms must equal a pair-by-pair computation of that
+    stage alone, with its own matching (final, aux, interm) or the fixed DN assignment."""
+    rng = np.random.default_rng(7)
+    tg = [_targets(rng, 3), _targets(rng, 0), _targets(rng, 2)]
+
+    def noisy(q):
+        st = _perfect_stage(tg, q, rng)
+        for k in ("pred_boxes", "pred_center", "pred_depth", "pred_size"):
+            st[k] = st[k] + 0.05 * torch.rand_like(st[k])
+        st["pred_logits"] = st["pred_logits"] + torch.randn_like(st["pred_logits"])
+        st["pred_rot"] = torch.as_tensor(random_rotation(rng, st["pred_rot"][..., 0, 0].numel()), dtype=torch.float32).view_as(st["pred_rot"])
+        return st
+
+    q = 6
+    main, aux0, aux1, interm = noisy(q), noisy(q), noisy(q), noisy(q + 2)  # interm: another query count
+    groups, g_max = 2, 3
+    dn_meta = {"pad_size": 2 * g_max * groups, "num_dn_group": groups, "single_pad": g_max}
+    dn, dn_aux0, dn_aux1 = noisy(dn_meta["pad_size"]), noisy(dn_meta["pad_size"]), noisy(dn_meta["pad_size"])
+    dn_meta["output_known_lbs_bboxes"] = dict(dn, aux_outputs=[dn_aux0, dn_aux1])
+    out = dict(main, aux_outputs=[aux0, aux1], interm_outputs=interm, dn_meta=dn_meta)
+    crit = SetCriterion(C, HungarianMatcher6D(), W, num_decoder_layers=3, with_interm=True, with_dn=True)
+    ld = crit(out, tg)
+    nb = 5.0
+    dn_idx = dn_positive_indices([3, 0, 2], dn_meta)
+    cases = [(main, "", None), (aux0, "_0", None), (aux1, "_1", None), (interm, "_interm", None),
+             (dn, "_dn", dn_idx), (dn_aux0, "_dn_0", dn_idx), (dn_aux1, "_dn_1", dn_idx)]
+    for stage, suffix, idx in cases:
+        indices = idx if idx is not None else crit.matcher(stage, tg)
+        ref = _reference_stage_terms(stage, tg, indices, nb * (groups if idx is not None else 1))
+        for k, v in ref.items():
+            assert math.isclose(float(ld[k + suffix]), v, rel_tol=1e-5, abs_tol=1e-6), k + suffix

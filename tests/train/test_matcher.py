@@ -143,3 +143,32 @@ def test_build_matcher_from_params():
     assert (m.cost_class, m.cost_bbox, m.cost_giou, m.cost_trans, m.cost_rot) == (2.0, 5.0, 2.0, 5.0, 2.0)
     assert m.use_3d_costs
     assert not build_matcher(load_params(variant="t4_r50_mc_off_rot5_depth5_scale5", validate_variants=False)).use_3d_costs
+
+
+def test_stages_matched_together_equal_each_stage_alone():
+    """match_stages stacks the stages of one query count per image; the assignment of every stage
+    must be the one it gets alone, whatever the grouping."""
+    rng = np.random.default_rng(5)
+    m = HungarianMatcher6D()
+    targets = []
+    for n in (3, 0, 4):
+        targets.append({
+            "labels": torch.as_tensor(rng.integers(0, 6, n)),
+            "boxes": torch.rand(n, 4) * 0.3 + 0.2,
+            "t": torch.rand(n, 3) + torch.tensor([0.0, 0.0, 0.5]),
+            "R": torch.as_tensor(random_rotation(rng, n), dtype=torch.float32) if n else torch.zeros(0, 3, 3),
+            "symmetric": torch.as_tensor(rng.uniform(size=n) < 0.5),
+        })
+
+    def stage(q):
+        return {"pred_logits": torch.randn(3, q, 6), "pred_boxes": torch.rand(3, q, 4) * 0.3 + 0.2,
+                "pred_trans": torch.rand(3, q, 3) + torch.tensor([0.0, 0.0, 0.5]),
+                "pred_rot": torch.as_tensor(random_rotation(rng, 3 * q * 6), dtype=torch.float32).view(3, q, 6, 3, 3)}
+
+    stages = [stage(7), stage(7), stage(9), stage(7)]
+    together = m.match_stages(stages, targets)
+    for st, got in zip(stages, together):
+        alone = m(st, targets)
+        for (i1, j1), (i2, j2) in zip(got, alone):
+            assert torch.equal(i1, i2) and torch.equal(j1, j2)
+    assert [len(i) for i, _ in together[0]] == [3, 0, 4]

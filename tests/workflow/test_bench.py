@@ -65,7 +65,8 @@ def test_tiny_yopo_breakdown_and_json_for_the_tables(tmp_path, capsys):
     # 160x128 at strides 16-128 gives 108 encoder tokens, more than the 50 queries
     res = benchmark_model(params, images=2, warmup=0, input_size=(160, 128), device="cpu")
     assert res["backbone_ms"] > 0 and res["transformer_ms"] > 0 and res["pose_head_ms"] > 0
-    assert res["calls_per_forward"]["pose_head"] == params["model"]["dec_layers"] + 1
+    # the shared pose head runs once on all decoder layers' queries, the proposals' head once
+    assert res["calls_per_forward"]["pose_head"] == 2
     assert "missing_parts" not in res and res["label"] == "tiny"
     out = tmp_path / "b.json"
     assert main(["bench", "--variant", "tiny", "--images", "1", "--warmup", "0", "--input-size", "160", "128",

@@ -226,10 +226,18 @@ class DINO(nn.Module):
         tr: TransformerOutput = self.transformer(srcs, lvl_masks, poss, dn_bbox, dn_label, attn_mask)
         hs = list(tr.hs)
         hs[0] = hs[0] + self.label_enc.weight[0, 0] * 0.0  # keeps label_enc in the graph without GT
-        layer_logits = [self.class_embed[l](h) for l, h in enumerate(hs)]
-        layer_boxes = [
-            (self.bbox_embed[l](h) + inverse_sigmoid(tr.references[l])).sigmoid() for l, h in enumerate(hs)
-        ]
+        if self.share_heads:
+            # one call of the shared heads on all layers at once: the same numbers as a loop over
+            # layers with L times fewer (small) operations, which is what a CPU step is made of
+            stacked = torch.stack(hs)
+            refs = torch.stack(tr.references[: len(hs)])
+            layer_logits = list(self.class_embed[0](stacked).unbind(0))
+            layer_boxes = list((self.bbox_embed[0](stacked) + inverse_sigmoid(refs)).sigmoid().unbind(0))
+        else:
+            layer_logits = [self.class_embed[l](h) for l, h in enumerate(hs)]
+            layer_boxes = [
+                (self.bbox_embed[l](h) + inverse_sigmoid(tr.references[l])).sigmoid() for l, h in enumerate(hs)
+            ]
         logits, boxes = dn_post_process(layer_logits, layer_boxes, dn_meta)
         interm_logits = self.transformer.enc_out_class_embed(tr.hs_enc)
         return {

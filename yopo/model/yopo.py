@@ -101,17 +101,18 @@ class YOPO(DINO):
         dn_meta = out["dn_meta"]
         dn_known = dn_meta.get("output_known_lbs_bboxes") if dn_meta else None
         n_layers = len(out["hs"])
-        for l, (h, box) in enumerate(zip(out["hs"], out["layer_boxes"])):
-            pose = self.pose_head(h, box, intrinsics, image_sizes)
-            match_dst = out if l == n_layers - 1 else out["aux_outputs"][l]
-            dn_dst = None
-            if dn_known is not None:
-                dn_dst = dn_known if l == n_layers - 1 else dn_known["aux_outputs"][l]
-            for k, v in pose.items():
-                dn_part, match_part = split_dn(v, dn_meta)
-                match_dst[k] = match_part
-                if dn_dst is not None and dn_part is not None:
-                    dn_dst[k] = dn_part
+        # the shared pose head runs once on the queries of all decoder layers, (L * B, N, D): the
+        # same numbers as one call per layer, with L times fewer operations
+        hs = torch.stack(out["hs"]).flatten(0, 1)
+        boxes = torch.stack(out["layer_boxes"]).flatten(0, 1)
+        pose = self.pose_head(hs, boxes, intrinsics.repeat(n_layers, 1, 1), image_sizes.repeat(n_layers, 1))
+        for k, v in pose.items():
+            dn_part, match_part = split_dn(v.unflatten(0, (n_layers, bsz)), dn_meta, dim=2)
+            for l in range(n_layers):
+                last = l == n_layers - 1
+                (out if last else out["aux_outputs"][l])[k] = match_part[l]
+                if dn_known is not None and dn_part is not None:
+                    (dn_known if last else dn_known["aux_outputs"][l])[k] = dn_part[l]
         out["interm_outputs"].update(self.interm_pose_head(out["hs_enc"], out["ref_enc"], intrinsics, image_sizes))
         return out
 

@@ -75,39 +75,60 @@ class HungarianMatcher6D(nn.Module):
 
     def cost_matrix(self, outputs: Mapping[str, Tensor], b: int, target: Mapping[str, Tensor]) -> Tensor:
         """The (Q, G) cost of image ``b`` (float, on the outputs' device)."""
-        logits = outputs["pred_logits"][b].float()
-        boxes = outputs["pred_boxes"][b].float()
+        return self._stage_costs([outputs], b, target)[0]
+
+    def _stage_costs(self, stages: Sequence[Mapping[str, Tensor]], b: int, target: Mapping[str, Tensor]) -> Tensor:
+        """The (S, Q, G) costs of image ``b`` for S stages with the same number of queries.
+
+        The stages' queries are stacked into one (S * Q, G) computation: the same numbers as S
+        separate ones, with S times fewer operations (a CPU step is made of small operations).
+        """
+        def rows(key: str) -> Tensor:
+            return torch.cat([st[key][b] for st in stages]).float() if len(stages) > 1 else stages[0][key][b].float()
+
+        logits, boxes = rows("pred_logits"), rows("pred_boxes")
         labels = target["labels"].long().to(logits.device)
         tboxes = target["boxes"].float().to(logits.device)
         c = self.cost_class * focal_class_cost(logits, labels, self.focal_alpha, self.focal_gamma)
         c = c + self.cost_bbox * torch.cdist(boxes, tboxes, p=1)
         c = c - self.cost_giou * generalized_box_iou(box_cxcywh_to_xyxy(boxes), box_cxcywh_to_xyxy(tboxes))
-        if self.use_3d_costs and "pred_trans" in outputs and "pred_rot" in outputs:
-            t = outputs["pred_trans"][b].float()
+        if self.use_3d_costs and all("pred_trans" in st and "pred_rot" in st for st in stages):
+            t = rows("pred_trans")
             c = c + self.cost_trans * torch.cdist(t, target["t"].float().to(t.device), p=2)
             sym = target.get("symmetric")
             if sym is None:
                 sym = torch.zeros(labels.shape, dtype=torch.bool)
-            c = c + self.cost_rot * pairwise_rotation_cost(
-                outputs["pred_rot"][b].float(), target["R"].float().to(t.device), labels, sym.to(t.device)
-            )
-        return c
+            c = c + self.cost_rot * pairwise_rotation_cost(rows("pred_rot"), target["R"].float().to(t.device), labels, sym.to(t.device))
+        return c.view(len(stages), -1, c.shape[-1])
 
     @torch.no_grad()
     def forward(self, outputs: Mapping[str, Any], targets: Sequence[Mapping[str, Tensor]]) -> list[tuple[Tensor, Tensor]]:
         """Per image (prediction indices, target indices), int64 on the CPU, sorted by prediction."""
-        out = []
+        return self.match_stages([outputs], targets)[0]
+
+    @torch.no_grad()
+    def match_stages(self, stages: Sequence[Mapping[str, Any]], targets: Sequence[Mapping[str, Tensor]]) -> list[list[tuple[Tensor, Tensor]]]:
+        """:meth:`forward` of several stages (decoder layers, proposals) at once: per stage, per
+        image (prediction indices, target indices).  Stages with different query counts are
+        matched in separate groups."""
+        out: list[list[tuple[Tensor, Tensor] | None]] = [[None] * len(targets) for _ in stages]
+        groups: dict[int, list[int]] = {}
+        for s, st in enumerate(stages):
+            groups.setdefault(int(st["pred_logits"].shape[1]), []).append(s)
+        empty = (torch.zeros(0, dtype=torch.long), torch.zeros(0, dtype=torch.long))
         for b, target in enumerate(targets):
-            g = int(target["labels"].numel())
-            if g == 0:
-                out.append((torch.zeros(0, dtype=torch.long), torch.zeros(0, dtype=torch.long)))
+            if int(target["labels"].numel()) == 0:
+                for s in range(len(stages)):
+                    out[s][b] = empty
                 continue
-            c = self.cost_matrix(outputs, b, target).cpu().numpy()
-            if not np.isfinite(c).all():
-                raise FloatingPointError(f"matcher: non-finite cost for image {b} (NaN/inf in predictions)")
-            i, j = linear_sum_assignment(c)
-            out.append((torch.as_tensor(i, dtype=torch.long), torch.as_tensor(j, dtype=torch.long)))
-        return out
+            for members in groups.values():
+                costs = self._stage_costs([stages[s] for s in members], b, target).cpu().numpy()
+                for s, c in zip(members, costs):
+                    if not np.isfinite(c).all():
+                        raise FloatingPointError(f"matcher: non-finite cost for image {b} (NaN/inf in predictions)")
+                    i, j = linear_sum_assignment(c)
+                    out[s][b] = (torch.as_tensor(i, dtype=torch.long), torch.as_tensor(j, dtype=torch.long))
+        return out  # type: ignore[return-value]
 
 
 def build_matcher(params: Mapping[str, Any]) -> HungarianMatcher6D:
