@@ -52,7 +52,7 @@ from ..geometry.boxes import box_cxcywh_to_xyxy, elementwise_generalized_box_iou
 from ..geometry.rotations import symmetric_geodesic_angle
 from ..model.denoising import dn_positive_indices
 from ..model.pose_head import select_class_slice
-from .matcher import HungarianMatcher6D, build_matcher
+from .matcher import HungarianMatcher6D, build_matcher, stages_by_query_count
 
 __all__ = [
     "DETECTION_TERMS",
@@ -240,10 +240,6 @@ class SetCriterion(nn.Module):
             terms["loss_scale"] = per_stage(((sz - tg["size"][t]) ** 2).sum(-1), size_all)
         return [{k: v[i] for k, v in terms.items()} for i in range(n_stages)]
 
-    def stage_losses(self, outputs, targets, indices, num_boxes, pose: bool) -> dict[str, Tensor]:
-        """All terms of one stage (no suffix)."""
-        return self.group_losses([outputs], targets, [indices], num_boxes, pose)[0]
-
     # ------------------------------------------------------------------ all stages
     def forward(self, outputs: Mapping[str, Any], targets: Sequence[Mapping[str, Tensor]]) -> dict[str, Tensor]:
         """Unweighted loss terms of every stage (keys with DINO's suffixes); weights in ``self.weight_dict``."""
@@ -254,10 +250,7 @@ class SetCriterion(nn.Module):
 
         def add(stages: Sequence[Mapping[str, Any]], suffixes: Sequence[str], stage_indices, norm: float, pose: bool) -> None:
             # stages that share a query count are computed together (the matcher does the same)
-            by_q: dict[int, list[int]] = {}
-            for i, st in enumerate(stages):
-                by_q.setdefault(int(st["pred_logits"].shape[1]), []).append(i)
-            for members in by_q.values():
+            for members in stages_by_query_count(stages):
                 group = self.group_losses([stages[i] for i in members], targets, [stage_indices[i] for i in members],
                                           norm, pose, tg)
                 for i, stage_terms in zip(members, group):

@@ -27,7 +27,7 @@ from torch import Tensor, nn
 from ..geometry.boxes import box_cxcywh_to_xyxy, generalized_box_iou
 from ..geometry.rotations import symmetric_geodesic_angle
 
-__all__ = ["HungarianMatcher6D", "build_matcher", "focal_class_cost", "pairwise_rotation_cost"]
+__all__ = ["HungarianMatcher6D", "build_matcher", "focal_class_cost", "pairwise_rotation_cost", "stages_by_query_count"]
 
 
 def focal_class_cost(logits: Tensor, tgt_labels: Tensor, alpha: float = 0.25, gamma: float = 2.0) -> Tensor:
@@ -51,6 +51,15 @@ def pairwise_rotation_cost(pred_rot: Tensor, tgt_R: Tensor, tgt_labels: Tensor, 
     else:
         r = pred_rot[:, tgt_labels.long().clamp(0, s - 1)]  # (N, G, 3, 3)
     return symmetric_geodesic_angle(r, tgt_R[None].to(r.dtype), tgt_symmetric.to(torch.bool)[None].expand(n, g))
+
+
+def stages_by_query_count(stages: Sequence[Mapping[str, Any]]) -> list[list[int]]:
+    """Indices of ``stages`` grouped by query count (``pred_logits.shape[1]``), in first-seen
+    order: the stages that can be stacked and computed together."""
+    groups: dict[int, list[int]] = {}
+    for i, st in enumerate(stages):
+        groups.setdefault(int(st["pred_logits"].shape[1]), []).append(i)
+    return list(groups.values())
 
 
 class HungarianMatcher6D(nn.Module):
@@ -112,16 +121,14 @@ class HungarianMatcher6D(nn.Module):
         image (prediction indices, target indices).  Stages with different query counts are
         matched in separate groups."""
         out: list[list[tuple[Tensor, Tensor] | None]] = [[None] * len(targets) for _ in stages]
-        groups: dict[int, list[int]] = {}
-        for s, st in enumerate(stages):
-            groups.setdefault(int(st["pred_logits"].shape[1]), []).append(s)
+        groups = stages_by_query_count(stages)
         empty = (torch.zeros(0, dtype=torch.long), torch.zeros(0, dtype=torch.long))
         for b, target in enumerate(targets):
             if int(target["labels"].numel()) == 0:
                 for s in range(len(stages)):
                     out[s][b] = empty
                 continue
-            for members in groups.values():
+            for members in groups:
                 costs = self._stage_costs([stages[s] for s in members], b, target).cpu().numpy()
                 for s, c in zip(members, costs):
                     if not np.isfinite(c).all():
