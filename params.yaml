@@ -44,7 +44,8 @@ data:
     num_workers: 2
     cache_gb: 0               # keep decoded training images in memory after their first read, up to this many GB
                               # (0: off; 0.92 MB per 640x480 image); same batches, fewer PNG decodes;
-                              # needs num_workers: 0 (the cache lives in the process that reads)
+                              # needs num_workers: 0 (the cache lives in the process that reads);
+                              # a one-epoch stage (finetune.epochs: 1) reads each image once and skips it
 
 # ----------------------------------------------------------------------------- model
 model:

@@ -41,3 +41,23 @@ def test_image_cache_needs_loading_in_the_training_process():
         settings_from_params(load_params(overrides=["data.loader.cache_gb=2"]))
     with pytest.raises(ConfigError, match=r"data\.loader\.cache_gb"):
         load_params(overrides=["data.loader.cache_gb=-1"])
+
+
+@pytest.mark.parametrize("finetune, epochs, cached", [(True, 1, False), (True, 2, True), (False, 1, False), (False, 12, True)])
+def test_one_epoch_stage_builds_its_dataset_without_the_cache(monkeypatch, tmp_path, finetune, epochs, cached):
+    import yopo.data.dataset as dataset_mod
+    from yopo.train.stage import run_training
+
+    class Built(Exception):
+        pass
+
+    def record(names, params, train, cache=True):
+        raise Built(cache)  # stop the stage here: only the dataset's arguments are under test
+
+    monkeypatch.setattr(dataset_mod, "build_dataset", record)
+    section = "finetune" if finetune else "train"
+    p = load_params(variant="tiny", overrides=[f"{section}.epochs={epochs}"])
+    with pytest.raises(Built) as got:
+        run_training(p, ["unused_index"], tmp_path / "run", init=tmp_path / "init.pt" if finetune else None,
+                     finetune=finetune, device="cpu")
+    assert got.value.args == (cached,)

@@ -39,7 +39,8 @@ border-cut box) stays in memory after its first read, until the budget is used u
 decode again. The cached arrays are read-only and every transform makes a new array, so the
 batches are the same with the cache as without it (a test checks this). The cache lives in the
 process that reads the images, so it needs ``data.loader.num_workers: 0`` (checked by the
-training settings).
+training settings). A one-epoch training stage (the demo's RFT) reads each image once and builds
+its dataset without the cache (``cache=False``).
 
 Augmentation randomness: each call draws from a fresh generator seeded by (``seed``, epoch
 counter, index), so results do not depend on the worker that serves the item; call
@@ -144,7 +145,7 @@ def _cxcywh_norm(b: np.ndarray, W: int, H: int) -> np.ndarray:
 class YopoDataset(Dataset):
     """Images and 9D targets of one or more annotation indices (see the module docstring)."""
 
-    def __init__(self, index_dirs: Sequence[str | os.PathLike], params: dict, train: bool) -> None:
+    def __init__(self, index_dirs: Sequence[str | os.PathLike], params: dict, train: bool, cache: bool = True) -> None:
         if isinstance(index_dirs, (str, os.PathLike)):
             index_dirs = [index_dirs]
         if not index_dirs:
@@ -169,7 +170,7 @@ class YopoDataset(Dataset):
             raise DataError(f"data.loader.cache_gb: {cache_gb} must be >= 0 (0: no cache)")
         # training sets only: a held-out evaluation is outside the training budget, and a second cache
         # would double the memory the key promises
-        self.cache: DecodedCache | None = DecodedCache(int(cache_gb * 1e9)) if cache_gb > 0 and self.train else None
+        self.cache: DecodedCache | None = DecodedCache(int(cache_gb * 1e9)) if cache_gb > 0 and self.train and cache else None
         self._offsets = np.cumsum([0] + [len(ix) for ix in self.indices])
 
     def __len__(self) -> int:
@@ -280,8 +281,12 @@ def resolve_index_dir(name_or_dir: str, params: dict) -> Path:
                     f"(run `snakemake -j2 {cand}`)")
 
 
-def build_dataset(names_or_index_dirs: str | Sequence[str], params: dict, train: bool) -> YopoDataset:
-    """:class:`YopoDataset` from names or folders; ``"camera25_train+real275_train"`` joins several."""
+def build_dataset(names_or_index_dirs: str | Sequence[str], params: dict, train: bool, cache: bool = True) -> YopoDataset:
+    """:class:`YopoDataset` from names or folders; ``"camera25_train+real275_train"`` joins several.
+
+    ``cache=False`` turns the decoded-image cache off whatever ``data.loader.cache_gb`` says (a run
+    that reads each image once, such as a one-epoch stage, would only fill it).
+    """
     if isinstance(names_or_index_dirs, (str, os.PathLike)):
         names_or_index_dirs = [n for n in str(names_or_index_dirs).split("+") if n]
-    return YopoDataset([resolve_index_dir(str(n), params) for n in names_or_index_dirs], params, train)
+    return YopoDataset([resolve_index_dir(str(n), params) for n in names_or_index_dirs], params, train, cache)

@@ -116,7 +116,8 @@ def run_training(params: Mapping[str, Any], train_index: Sequence[str], out: str
             raise ckpt_mod.params_changed_error(last, diff)
     if finetune and init is None and last is None:
         raise ConfigError("--finetune needs --init (the joint stage's model.pt)")
-    train_set = build_dataset(list(train_index), dict(params), train=True)
+    # a one-epoch stage (the demo's RFT) reads each image once: a decoded-image cache would only fill
+    train_set = build_dataset(list(train_index), dict(params), train=True, cache=settings.epochs > 1)
     cats = CATEGORY_SETS[train_set.category_set]
     seed_everything(settings.seed)  # identical initial weights on every rank
     model = build_model(params, cats.num_classes).to(dev)
