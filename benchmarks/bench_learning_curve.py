@@ -13,6 +13,9 @@ IoU25 >= 35 and 10cm >= 50, read off the same curve at the last evaluation withi
 
 Outputs: the run folder (``metrics/eval.tsv`` is the curve, ``metrics/train.tsv`` the losses)
 and ``<out>/learning_curve.json``. ``--resume`` continues an interrupted benchmark run.
+With ``train.ema.enabled`` the curve and ``model.pt`` are the EMA weights; the raw weights of the
+same run (``checkpoints/last.pt``) are then evaluated too and reported as ``raw_end`` (the
+targets are checked on the curve).
 Exit code 0 when the 60-minute targets are met, 1 otherwise (the figures are printed either way).
 """
 
@@ -42,6 +45,27 @@ def curve_report(rows: list[dict], budget: float) -> dict:
         checks[f"{horizon:g}min"] = {"at_minutes": float(r["minutes"]), "step": int(r["step"]), "reached": got,
                                      "targets": want, "met": all(got[k] >= v for k, v in want.items())}
     return checks
+
+
+def raw_end_reading(params: dict, run_dir: Path, val_index: str) -> dict:
+    """Held-out metrics of the raw (non-EMA) weights in ``run_dir/checkpoints/last.pt``, read as the
+    in-training evaluation reads (the run's params, post-processing and protocol), plus ``step``."""
+    import torch
+
+    from yopo.model.yopo import build_model
+    from yopo.train.checkpoint import load_checkpoint
+    from yopo.train.held_out import held_out_evaluator
+
+    ck = load_checkpoint(run_dir / "checkpoints" / "last.pt")
+    model = build_model(params, int(ck["extra"]["num_classes"]))
+    model.load_state_dict(ck["model"])
+    model.eval()
+    step = int(ck["progress"]["global_step"])
+    device = "cuda" if torch.cuda.is_available() else "cpu"
+    evaluator = held_out_evaluator(params, val_index, device, params["train"]["batch_size_per_gpu"])
+    with torch.no_grad():
+        metrics = dict(evaluator(model.to(device), step, int(ck["progress"]["epoch"]) + 1))
+    return {"step": step, **metrics}
 
 
 def main(argv=None) -> int:
@@ -82,9 +106,13 @@ def main(argv=None) -> int:
     checks = curve_report(rows, a.minutes)
     for name, c in checks.items():
         print(f"  target {name}: {c.get('reached')} vs {c['targets']} -> {'MET' if c['met'] else 'NOT MET'}")
-    write_json_atomic(Path(a.out) / "learning_curve.json", {
-        "variant": a.variant, "minutes_budget": a.minutes, "steps": res.global_step, "epochs": res.epochs_done,
-        "curve": rows, "targets": checks, "overrides": overrides})
+    report = {"variant": a.variant, "minutes_budget": a.minutes, "steps": res.global_step, "epochs": res.epochs_done,
+              "curve": rows, "targets": checks, "overrides": overrides}
+    if params["train"]["ema"]["enabled"]:
+        raw = raw_end_reading(params, Path(a.out), a.val_index)
+        print(f"  raw (non-EMA) weights at step {raw['step']}: " + "  ".join(f"{k} {raw.get(k, float('nan')):.1f}" for k in SHOWN))
+        report["raw_end"] = raw
+    write_json_atomic(Path(a.out) / "learning_curve.json", report)
     return 0 if all(c["met"] for c in checks.values()) and checks else 1
 
 

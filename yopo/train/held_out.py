@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any, Callable, Mapping
 
 import torch
 from torch import nn
@@ -11,7 +11,7 @@ from torch.utils.data import Dataset
 
 from ..postprocess import PostprocessOptions
 
-__all__ = ["HeldOutEvaluator"]
+__all__ = ["HeldOutEvaluator", "held_out_evaluator"]
 
 
 class HeldOutEvaluator:
@@ -65,3 +65,17 @@ class HeldOutEvaluator:
         out = {k.lower(): (float(v) if v is not None else float("nan")) for k, v in result["mean"].items()}
         out["eval_images"] = len(records)
         return out
+
+
+def held_out_evaluator(params: Mapping[str, Any], val_index: str | Path, device: torch.device | str,
+                       batch_size: int = 4) -> HeldOutEvaluator:
+    """The held-out evaluator of a training run: ``val_index`` read with the run's params (test-time
+    transforms), post-processed and scored as ``params['evaluation']`` says, on the first
+    ``train.eval_max_images`` images (all when null)."""
+    from ..data.dataset import build_dataset, collate_fn
+
+    ev = params.get("evaluation", {})
+    val_set = build_dataset(str(val_index), dict(params), train=False)
+    return HeldOutEvaluator(val_set, collate_fn, device, protocol=ev.get("protocol", "nocs"),
+                            options=PostprocessOptions.from_params(ev),
+                            max_images=params["train"].get("eval_max_images"), batch_size=batch_size)

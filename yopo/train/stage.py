@@ -18,12 +18,11 @@ import torch
 from torch import nn
 
 from ..io import ConfigError
-from ..postprocess import PostprocessOptions
 from . import checkpoint as ckpt_mod
 from .checkpoint import CheckpointError
 from .distributed import DistInfo, barrier
 from .engine import Trainer, TrainResult, seed_everything
-from .held_out import HeldOutEvaluator
+from .held_out import held_out_evaluator
 from .settings import settings_from_params
 from .step import YopoStep
 
@@ -124,14 +123,7 @@ def run_training(params: Mapping[str, Any], train_index: Sequence[str], out: str
     if init is not None and last is None:
         load_init_weights(model, init)
     criterion = build_criterion(params, cats.num_classes).to(dev)
-    eval_fn = None
-    if val_index:
-        ev = params.get("evaluation", {})
-        val_set = build_dataset(val_index, dict(params), train=False)
-        eval_fn = HeldOutEvaluator(val_set, collate_fn, dev, protocol=ev.get("protocol", "nocs"),
-                                   options=PostprocessOptions.from_params(ev),
-                                   max_images=params["train"].get("eval_max_images"),
-                                   batch_size=settings.batch_size_per_gpu)
+    eval_fn = held_out_evaluator(params, val_index, dev, settings.batch_size_per_gpu) if val_index else None
     extra = {"variant": params.get("_variant", "base"), "finetune": bool(finetune),
              "train_index": [str(p) for p in train_index], "val_index": str(val_index) if val_index else None,
              "init": str(init) if init else None, "num_classes": cats.num_classes, "category_set": cats.name,

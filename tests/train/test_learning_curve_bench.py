@@ -1,0 +1,55 @@
+"""benchmarks/bench_learning_curve.py reads the raw weights of an EMA run from its last checkpoint."""
+
+from __future__ import annotations
+
+import importlib.util
+from pathlib import Path
+
+import pytest
+import torch
+
+from yopo.config import load_params
+from yopo.model.yopo import build_model
+from yopo.train.checkpoint import save_checkpoint
+
+SCRIPT = Path(__file__).resolve().parents[2] / "benchmarks" / "bench_learning_curve.py"
+
+
+@pytest.fixture(scope="module")
+def bench():
+    spec = importlib.util.spec_from_file_location("bench_learning_curve", SCRIPT)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_raw_end_reading_evaluates_the_checkpoint_weights_not_the_ema(bench, tmp_path, monkeypatch):
+    import yopo.train.held_out as held_out
+
+    params = load_params(variant="tiny", overrides=["train.ema.enabled=true", "evaluation.nms_iou=0.5"])
+    torch.manual_seed(0)
+    raw = build_model(params, 6)
+    ema = {k: v + 1.0 if v.is_floating_point() else v for k, v in raw.state_dict().items()}
+    run = tmp_path / "run"
+    save_checkpoint(run / "checkpoints" / "last.pt", {
+        "model": raw.state_dict(), "ema": {"module": ema}, "extra": {"num_classes": 6},
+        "progress": {"global_step": 123, "epoch": 4}})
+    seen = {}
+
+    def fake_evaluator(p, val_index, device, batch_size=4):
+        seen.update(params=p, val_index=val_index, batch_size=batch_size)
+
+        def evaluate(model, step, epoch):
+            seen.update(training=model.training, step=step, epoch=epoch, grad=torch.is_grad_enabled(),
+                        state={k: v.clone() for k, v in model.state_dict().items()})
+            return {"iou25": 12.5, "10cm": 25.0}
+        return evaluate
+
+    monkeypatch.setattr(held_out, "held_out_evaluator", fake_evaluator)
+    got = bench.raw_end_reading(params, run, "some/val_index")
+    assert got == {"step": 123, "iou25": 12.5, "10cm": 25.0}
+    assert seen["val_index"] == "some/val_index" and seen["params"]["evaluation"]["nms_iou"] == 0.5
+    assert seen["batch_size"] == params["train"]["batch_size_per_gpu"]
+    assert (seen["step"], seen["epoch"], seen["training"], seen["grad"]) == (123, 5, False, False)
+    for k, v in raw.state_dict().items():
+        assert torch.equal(seen["state"][k], v), k
