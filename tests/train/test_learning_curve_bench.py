@@ -2,9 +2,6 @@
 
 from __future__ import annotations
 
-import importlib.util
-from pathlib import Path
-
 import pytest
 import torch
 
@@ -12,15 +9,10 @@ from yopo.config import load_params
 from yopo.model.yopo import build_model
 from yopo.train.checkpoint import save_checkpoint
 
-SCRIPT = Path(__file__).resolve().parents[2] / "benchmarks" / "bench_learning_curve.py"
-
 
 @pytest.fixture(scope="module")
-def bench():
-    spec = importlib.util.spec_from_file_location("bench_learning_curve", SCRIPT)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+def bench(load_benchmark):
+    return load_benchmark("bench_learning_curve")
 
 
 def test_raw_end_reading_evaluates_the_checkpoint_weights_not_the_ema(bench, tmp_path, monkeypatch):

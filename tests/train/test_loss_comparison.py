@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import importlib.util
 import io
 from pathlib import Path
 
@@ -11,16 +10,11 @@ import pytest
 from yopo.io import write_json_atomic
 from yopo.train.logging import TrainLogger, means_by_images_seen, read_train_table
 
-SCRIPT = Path(__file__).resolve().parents[2] / "benchmarks" / "compare_train_losses.py"
-
 
 @pytest.fixture(scope="module")
-def cmp():
+def cmp(load_benchmark):
     """benchmarks/compare_train_losses.py as a module."""
-    spec = importlib.util.spec_from_file_location("compare_train_losses", SCRIPT)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+    return load_benchmark("compare_train_losses")
 
 
 def _log_run(run: Path, batch: int, steps: int, loss_of_images, log_every: int = 2) -> None:

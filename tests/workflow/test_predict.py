@@ -205,18 +205,13 @@ def test_a_missing_index_names_the_snakemake_target(checkpoint, tmp_path, capsys
     assert rc == 2 and "snakemake" in err and "real275_test" in err
 
 
-def test_error_analysis_benchmark_reports_every_table_on_an_index(checkpoint, test_index, tmp_path, capsys):
+def test_error_analysis_benchmark_reports_every_table_on_an_index(checkpoint, test_index, tmp_path, capsys,
+                                                                  load_benchmark):
     """benchmarks/bench_error_analysis.py end to end: the figures add up to the index's GT and K."""
-    import importlib.util
-    from pathlib import Path
-
     from yopo.data.index import load_index
     from yopo.evaluation.diagnostics import ERROR_KINDS
 
-    script = Path(__file__).resolve().parents[2] / "benchmarks" / "bench_error_analysis.py"
-    spec = importlib.util.spec_from_file_location("bench_error_analysis", script)
-    bench = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(bench)
+    bench = load_benchmark("bench_error_analysis")
     out = tmp_path / "errors.json"
     assert bench.main(["--checkpoint", str(checkpoint), "--index", str(test_index), "--json", str(out)]) == 0
     rep = json.loads(out.read_text())
