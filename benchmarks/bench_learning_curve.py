@@ -54,14 +54,16 @@ def raw_end_reading(params: dict, run_dir: Path, val_index: str) -> dict:
 
     from yopo.model.yopo import build_model
     from yopo.train.checkpoint import load_checkpoint
+    from yopo.train.distributed import DistInfo
     from yopo.train.held_out import held_out_evaluator
+    from yopo.train.stage import pick_device
 
     ck = load_checkpoint(run_dir / "checkpoints" / "last.pt")
     model = build_model(params, int(ck["extra"]["num_classes"]))
     model.load_state_dict(ck["model"])
     model.eval()
     step = int(ck["progress"]["global_step"])
-    device = "cuda" if torch.cuda.is_available() else "cpu"
+    device = pick_device(None, DistInfo())  # where run_training trained this single-process run
     evaluator = held_out_evaluator(params, val_index, device, params["train"]["batch_size_per_gpu"])
     with torch.no_grad():
         metrics = dict(evaluator(model.to(device), step, int(ck["progress"]["epoch"]) + 1))
