@@ -136,7 +136,9 @@ train:
                               # wsd: constant, then linear from the first of lr_drop_epochs to lr x min_lr_ratio at the end
   min_lr_ratio: 0.0           # cosine and wsd: final lr as a fraction of lr
   warmup_steps: 0             # linear lr warm-up over the first optimizer steps (DINO: none)
-  ema: {enabled: false, decay: 0.9997}   # DINO use_ema=False; model.pt holds the EMA weights when on
+  ema: {enabled: false, decay: 0.9997,   # DINO use_ema=False; model.pt holds the EMA weights when on
+        load_at_drop: false}  # true: at each lr drop the trained weights are replaced by the EMA's (the optimizer
+                              # state kept), so the low-lr phase starts from the average (Switch EMA, once per drop)
   checkpoint_every_steps: 500 # plus one at every epoch end (checkpoints/last.pt, atomic)
   log_every_steps: 20
   eval_every_epochs: 1        # held-out evaluation (--val-index) every N epochs; 0: only after the last

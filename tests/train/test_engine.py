@@ -115,6 +115,49 @@ def test_ema_weights_go_to_model_pt(tmp_path):
     ema_w = final["model"]["head.weight"]
     assert torch.equal(ema_w, tr.ema.module.head.weight) and not torch.equal(ema_w, tr.raw_model.head.weight)
 
+def test_ema_load_at_drop_starts_the_low_lr_phase_from_the_average(tmp_path):
+    # lr_gamma 1e-30: after the drop the steps no longer move any weight (the update rounds away), so the
+    # final trained weights are the weights the low-lr phase started from
+    ema = dict(ema_enabled=True, ema_decay=0.9, lr_drop_epochs=(1,))
+    first = make_trainer(tmp_path / "first", toy_settings(epochs=1, **ema))
+    first.fit()  # the first epoch alone: the average at the drop
+    at_drop_avg, at_drop_raw = flat_params(first.ema.module), flat_params(first.raw_model)
+    assert not torch.equal(at_drop_avg, at_drop_raw)
+    runs = {}
+    for load in (True, False):
+        stream = io.StringIO()
+        tr = make_trainer(tmp_path / f"load{load}", toy_settings(epochs=2, lr_gamma=1e-30, ema_load_at_drop=load,
+                                                                 **ema), stream=stream)
+        tr.fit()
+        runs[load] = flat_params(tr.raw_model)
+        assert ("the trained weights are now the EMA's" in stream.getvalue()) is load
+    assert torch.equal(runs[True], at_drop_avg)
+    assert torch.equal(runs[False], at_drop_raw)
+    # a run interrupted right after the drop's epoch-end checkpoint and resumed from it loads the average
+    # once, as the uninterrupted run does
+    class Interrupted(Exception):
+        pass
+
+    class StopAtSecondEpoch(ToyStep):
+        def __call__(self, model, batch):
+            if self.calls == 2 * 6:  # 6 steps x 2 micro-batches: the first call of epoch 2
+                raise Interrupted
+            return super().__call__(model, batch)
+
+    s = toy_settings(epochs=2, ema_load_at_drop=True, **ema)
+    ref = make_trainer(tmp_path / "ref", s)
+    ref.fit()
+    with pytest.raises(Interrupted):
+        make_trainer(tmp_path / "part", s, step_fn=StopAtSecondEpoch()).fit()
+    ck = safe_torch_load(tmp_path / "part" / "checkpoints" / "last.pt")
+    assert ck["progress"]["global_step"] == 6 and ck["progress"]["drops_applied"] == 0
+    resumed = make_trainer(tmp_path / "part", s)
+    resumed.load(tmp_path / "part" / "checkpoints" / "last.pt")
+    resumed.fit()
+    assert torch.equal(flat_params(resumed.raw_model), flat_params(ref.raw_model))
+    assert torch.equal(flat_params(resumed.ema.module), flat_params(ref.ema.module))
+    assert safe_torch_load(tmp_path / "part" / "checkpoints" / "last.pt")["progress"]["drops_applied"] == 1
+
 def test_plain_lines_and_tqdm(tmp_path):
     from yopo.train.logging import TrainLogger
 

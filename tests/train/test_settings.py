@@ -34,6 +34,14 @@ def test_settings_from_params_and_tiny_variant():
     assert tiny["data"]["loader"]["cache_gb"] > 0 and p["data"]["loader"]["cache_gb"] == 0  # 275K CAMERA25 images
 
 
+def test_ema_load_at_drop_needs_the_ema():
+    assert settings_from_params(load_params(overrides=["train.ema.enabled=true",
+                                                       "train.ema.load_at_drop=true"])).ema_load_at_drop
+    assert not settings_from_params(load_params()).ema_load_at_drop  # the paper: no EMA at all
+    with pytest.raises(ConfigError, match=r"train\.ema\.load_at_drop: true needs train\.ema\.enabled: true"):
+        settings_from_params(load_params(overrides=["train.ema.load_at_drop=true"]))
+
+
 def test_image_cache_needs_loading_in_the_training_process():
     ok = settings_from_params(load_params(overrides=["data.loader.cache_gb=2", "data.loader.num_workers=0"]))
     assert ok.num_workers == 0

@@ -249,6 +249,7 @@ properties:
         properties:
           enabled: {type: boolean, default: false}
           decay: {type: number, exclusiveMinimum: 0, exclusiveMaximum: 1, default: 0.9997}
+          load_at_drop: {type: boolean, default: false}
       checkpoint_every_steps: {$ref: "#/$defs/pos_int", default: 500}
       log_every_steps: {$ref: "#/$defs/pos_int", default: 20}
       eval_every_epochs: {$ref: "#/$defs/nonneg_int", default: 1}

@@ -161,6 +161,7 @@ class Trainer:
                                    settings.lr_drop_epochs, settings.lr_gamma, settings.warmup_steps,
                                    settings.min_lr_ratio)
         self.global_step = 0
+        self.drops_applied = 0  # lr drops the run has passed (train.ema.load_at_drop acts once per drop)
         self.epoch = 0
         self.step_in_epoch = 0
         self.elapsed_before = 0.0
@@ -196,6 +197,7 @@ class Trainer:
             "progress": {"global_step": self.global_step, "epoch": self.epoch, "step_in_epoch": self.step_in_epoch,
                          # samples of the epoch's permutation already consumed by all ranks together
                          "sampler_global_position": self.step_in_epoch * self.s.global_batch_size,
+                         "drops_applied": self.drops_applied,
                          "elapsed_seconds": elapsed, "cpu_seconds": self._cpu_now()},
             "batch": {"global": self.s.global_batch_size, "per_gpu": self.s.batch_size_per_gpu,
                       "world_size": self.dist.world_size, "accumulation": self.accum},
@@ -243,6 +245,9 @@ class Trainer:
         self.global_step = int(prog["global_step"])
         self.epoch = int(prog["epoch"])
         self.step_in_epoch = int(prog["step_in_epoch"])
+        # checkpoints from before the key: the drops of the last step taken (exact for the step schedule)
+        self.drops_applied = int(prog.get("drops_applied", self.schedule.drops_passed(self.global_step - 1)
+                                          if self.global_step else 0))
         self.elapsed_before = float(prog.get("elapsed_seconds", 0.0))
         self.cpu_before = float(prog.get("cpu_seconds", 0.0))
         self.last_eval = dict(ck.get("last_eval") or {})
@@ -332,6 +337,16 @@ class Trainer:
             self.ema.update(self.model)
         return sums, gn
 
+    def _at_lr_drop(self, logger: TrainLogger, drops: int) -> None:
+        """Before the first step at a lower lr: with ``train.ema.load_at_drop`` the trained weights
+        become the EMA's, so that the low-lr phase starts from the average (every rank holds the
+        same average, so DDP replicas stay equal)."""
+        self.drops_applied = drops
+        if self.ema is not None and self.s.ema_load_at_drop:
+            self.ema.copy_to(self.model)
+            logger.info(f"lr drop {drops} before step {self.global_step + 1}: the trained weights are now the EMA's "
+                        "(train.ema.load_at_drop)")
+
     def eval_model(self) -> nn.Module:
         """The weights used for evaluation and in ``model.pt``: the EMA when enabled."""
         return self.ema.module if self.ema is not None else unwrap_model(self.model)
@@ -407,7 +422,10 @@ class Trainer:
                             break
                         budget_progress = spent if s.budget_schedule else None
                     self.schedule.apply(self.optimizer, self.global_step, budget_progress)
-                    lr_dropped = self.schedule.drops_passed(self.global_step, budget_progress) > 0
+                    drops = self.schedule.drops_passed(self.global_step, budget_progress)
+                    if drops > self.drops_applied:
+                        self._at_lr_drop(logger, drops)
+                    lr_dropped = drops > 0
                     try:
                         losses, gn = self._train_step(it, epoch, lr_dropped)
                     except RuntimeError as exc:  # torch.OutOfMemoryError is a RuntimeError

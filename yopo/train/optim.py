@@ -109,6 +109,16 @@ class ModelEMA:
             torch._foreach_mul_(avg, d)
             torch._foreach_add_(avg, new, alpha=1 - d)
 
+    @torch.no_grad()
+    def copy_to(self, model: nn.Module) -> None:
+        """Overwrite ``model``'s weights and buffers with the average (``train.ema.load_at_drop``);
+        the optimizer state and the average itself are left as they are."""
+        dst = unwrap_model(model)
+        pairs = itertools.chain(zip(dst.parameters(), self.module.parameters(), strict=True),
+                                zip(dst.buffers(), self.module.buffers(), strict=True))
+        for d, v in pairs:
+            d.copy_(v)
+
     def state_dict(self) -> dict[str, Any]:
         return {"decay": self.decay, "updates": self.updates, "module": self.module.state_dict()}
 

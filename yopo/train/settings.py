@@ -40,6 +40,7 @@ class TrainSettings:
     num_workers: int = 2
     ema_enabled: bool = False
     ema_decay: float = 0.9997
+    ema_load_at_drop: bool = False          # copy the EMA weights into the trained model at each lr drop
     checkpoint_every_steps: int = 500
     log_every_steps: int = 20
     eval_every_epochs: int = 1              # 0: only after the last epoch
@@ -74,6 +75,7 @@ def settings_from_params(params: Mapping[str, Any], finetune: bool = False) -> T
         amp_dtype=tr.get("amp_dtype", "bfloat16"), seed=int(params.get("seed", 42)),
         num_workers=int(params.get("data", {}).get("loader", {}).get("num_workers", 2)),
         ema_enabled=bool(ema.get("enabled", False)), ema_decay=float(ema.get("decay", 0.9997)),
+        ema_load_at_drop=bool(ema.get("load_at_drop", False)),
         checkpoint_every_steps=tr["checkpoint_every_steps"], log_every_steps=tr["log_every_steps"],
         eval_every_epochs=tr.get("eval_every_epochs", 1), eval_every_steps=tr.get("eval_every_steps", 0),
         max_minutes=tr.get("max_minutes"), budget_schedule=bool(tr.get("budget_schedule", False)),
@@ -98,6 +100,8 @@ def settings_from_params(params: Mapping[str, Any], finetune: bool = False) -> T
         raise ConfigError(f"data.loader.cache_gb={cache_gb} needs data.loader.num_workers: 0 (it is "
                           f"{s.num_workers}): each loader worker would fill its own copy and lose it at the end of "
                           "every epoch")
+    if s.ema_load_at_drop and not s.ema_enabled:
+        raise ConfigError("train.ema.load_at_drop: true needs train.ema.enabled: true (there is no average to load)")
     if s.pose_loss_scale_before_drop != 1.0 and s.lr_schedule == "cosine":
         raise ConfigError(f"train.pose_loss_scale_before_drop={s.pose_loss_scale_before_drop}: it applies until the "
                           f"first lr drop, which train.lr_schedule={s.lr_schedule!r} does not have; use "
