@@ -140,6 +140,8 @@ train:
         load_at_drop: false}  # true: at each lr drop the trained weights are replaced by the EMA's (the optimizer
                               # state kept), so the low-lr phase starts from the average (Switch EMA, once per drop)
   checkpoint_every_steps: 500 # plus one at every epoch end (checkpoints/last.pt, atomic)
+  keep_checkpoint_steps: []   # also keep the checkpoints of these steps (checkpoints/step_N.pt), e.g. the step
+                              # of an lr drop, to branch a paired ablation from it (yopo train --branch-from)
   log_every_steps: 20
   eval_every_epochs: 1        # held-out evaluation (--val-index) every N epochs; 0: only after the last
   eval_every_steps: 0         # ... and every N optimizer steps (learning curves); 0: off

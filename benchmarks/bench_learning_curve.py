@@ -12,7 +12,10 @@ IoU25 >= 35 and 10cm >= 50, read off the same curve at the last evaluation withi
         --val-index results/index/synthetic_real_test --out results/bench/learning_curve_tiny
 
 Outputs: the run folder (``metrics/eval.tsv`` is the curve, ``metrics/train.tsv`` the losses)
-and ``<out>/learning_curve.json``. ``--resume`` continues an interrupted benchmark run.
+and ``<out>/learning_curve.json``. ``--resume`` continues an interrupted benchmark run;
+``--branch-from RUN/checkpoints/step_N.pt`` starts from another run's kept checkpoint with this
+command's params (a paired ablation of what follows step N: keep it with
+``--set 'train.keep_checkpoint_steps=[N]'`` in the first run).
 With ``train.ema.enabled`` the curve and ``model.pt`` are the EMA weights; the raw weights of the
 same run (``checkpoints/last.pt``) are then evaluated too and reported as ``raw_end`` (the
 targets are checked on the curve).
@@ -82,6 +85,9 @@ def main(argv=None) -> int:
     ap.add_argument("--eval-max-images", type=int, default=None)
     ap.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE")
     ap.add_argument("--resume", action="store_true")
+    ap.add_argument("--branch-from", default=None, metavar="CKPT",
+                    help="start from another run's checkpoint (its checkpoints/step_N.pt) with this command's "
+                         "params: a paired ablation from that step (yopo.train.stage.run_training)")
     ap.add_argument("--keep-epochs", action="store_true",
                     help="keep the variant's epochs and lr drops (with train.budget_schedule the drops then fall at "
                          "the same fractions of the time budget); default: 1000 epochs without drops")
@@ -99,7 +105,8 @@ def main(argv=None) -> int:
     if a.eval_max_images:
         overrides.append(f"train.eval_max_images={a.eval_max_images}")
     params = load_params(a.params, variant=a.variant, overrides=overrides)
-    res = run_training(params, a.train_index, a.out, val_index=a.val_index, resume=a.resume)
+    res = run_training(params, a.train_index, a.out, val_index=a.val_index, resume=a.resume,
+                       branch_from=a.branch_from)
     rows = read_eval_table(a.out)
     print(f"\nheld-out {a.val_index} (protocol {params['evaluation']['protocol']}), variant {a.variant}:")
     print("  minutes   step  " + "  ".join(f"{k:>9}" for k in SHOWN))

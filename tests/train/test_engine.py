@@ -157,6 +157,17 @@ def test_ema_load_at_drop_starts_the_low_lr_phase_from_the_average(tmp_path):
     assert torch.equal(flat_params(resumed.raw_model), flat_params(ref.raw_model))
     assert torch.equal(flat_params(resumed.ema.module), flat_params(ref.ema.module))
     assert safe_torch_load(tmp_path / "part" / "checkpoints" / "last.pt")["progress"]["drops_applied"] == 1
+    # the paired ablation of docs/tiny_model.md: a run without it keeps its checkpoint at the drop, and a
+    # run branched from there with it ends as the uninterrupted run with it
+    control = make_trainer(tmp_path / "control", toy_settings(epochs=2, keep_checkpoint_steps=(3, 6), **ema))
+    control.fit()
+    kept = safe_torch_load(tmp_path / "control" / "checkpoints" / "step_6.pt")
+    assert kept["progress"]["global_step"] == 6 and kept["progress"]["drops_applied"] == 0
+    assert safe_torch_load(tmp_path / "control" / "checkpoints" / "step_3.pt")["progress"]["global_step"] == 3
+    branched = make_trainer(tmp_path / "branched", s)
+    branched.load(tmp_path / "control" / "checkpoints" / "step_6.pt", branch=True)
+    branched.fit()
+    assert torch.equal(flat_params(branched.raw_model), flat_params(ref.raw_model))
 
 def test_plain_lines_and_tqdm(tmp_path):
     from yopo.train.logging import TrainLogger
@@ -220,6 +231,21 @@ def test_cli_trains_tiny_yopo_end_to_end(tmp_path, tiny_index, capsys):
     old = list((run / "superseded").iterdir())
     assert len(old) == 1 and (old[0] / "model.pt").is_file() and (old[0] / "checkpoints" / "last.pt").is_file()
     assert (run / "model.pt").is_file() and len((run / "metrics" / "train.tsv").read_text().splitlines()) == 3
+    # a kept step checkpoint branches a paired run with other params (a resume would refuse them);
+    # the folder holds the loss.depth=5.0 run, so this retrains the first configuration, keeping step 1
+    kept = args + ["--resume", "--set", "train.keep_checkpoint_steps=[1]"]
+    assert main(kept + ["--restart-if-changed"]) == 0 and (run / "checkpoints" / "step_1.pt").is_file()
+    capsys.readouterr()
+    branch = tmp_path / "branch"
+    b_args = [a if a != str(run) else str(branch) for a in args] + ["--set", "loss.depth=5.0"]
+    assert main(b_args + ["--branch-from", str(run / "checkpoints" / "step_1.pt")]) == 0
+    out = capsys.readouterr().out
+    assert "at step 1; params changed: loss.depth: 50.0 -> 5.0" in out and "resuming at step 1" in out
+    rows = (branch / "metrics" / "train.tsv").read_text().splitlines()
+    first = (run / "metrics" / "train.tsv").read_text().splitlines()
+    assert rows[:2] == first[:2] and [int(r.split("\t")[0]) for r in rows[1:]] == [1, 2]
+    ck = safe_torch_load(branch / "checkpoints" / "last.pt")
+    assert ck["progress"]["global_step"] == 2 and '"depth": 5.0' in ck["extra"]["params_json"]
     # RFT from the joint model.pt with the finetune schedule
     ft = ["train", "--variant", "tiny", "--finetune", "--init", str(run / "model.pt"), "--train-index",
           str(tiny_index["train"]), "--out", str(tmp_path / "rft"), "--set", "finetune.epochs=1",

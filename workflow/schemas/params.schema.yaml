@@ -251,6 +251,7 @@ properties:
           decay: {type: number, exclusiveMinimum: 0, exclusiveMaximum: 1, default: 0.9997}
           load_at_drop: {type: boolean, default: false}
       checkpoint_every_steps: {$ref: "#/$defs/pos_int", default: 500}
+      keep_checkpoint_steps: {type: array, items: {$ref: "#/$defs/pos_int"}, default: []}
       log_every_steps: {$ref: "#/$defs/pos_int", default: 20}
       eval_every_epochs: {$ref: "#/$defs/nonneg_int", default: 1}
       eval_every_steps: {$ref: "#/$defs/nonneg_int", default: 0}

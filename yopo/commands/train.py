@@ -21,7 +21,9 @@ Outputs in ``--out``: ``model.pt`` (inference weights), ``checkpoints/last.pt`` 
 ``metrics/train.tsv``, ``metrics/eval.tsv``, ``metrics.json`` and ``train_summary.json``.
 Multi-GPU runs are started by ``torchrun`` (its environment selects DDP); a plain call is one
 process. ``--resume`` continues from ``checkpoints/last.pt`` when there is one and starts
-fresh otherwise; without it an existing checkpoint is an error.
+fresh otherwise; without it an existing checkpoint is an error. ``--branch-from CKPT`` starts a
+new run folder from another run's checkpoint with other params (a paired ablation: both share every
+step up to it), e.g. from the lr drop of a run trained with ``train.keep_checkpoint_steps``.
 """
 
 from __future__ import annotations
@@ -48,6 +50,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--restart-if-changed", action="store_true",
                         help="with --resume: if the checkpoint was written with other params, move the run to "
                              "RUN_DIR/superseded/<time>/ and train from the start (else such a resume is refused)")
+    parser.add_argument("--branch-from", default=None, metavar="CKPT",
+                        help="start from another run's checkpoint (e.g. its checkpoints/step_N.pt, "
+                             "train.keep_checkpoint_steps) with these params, for a paired ablation from that step")
     parser.add_argument("--finetune", action="store_true", help="RFT: use the finetune.* schedule (needs --init)")
     parser.add_argument("--device", default="auto", help="auto (CUDA when available), cpu, cuda or cuda:N")
 
@@ -61,7 +66,7 @@ def run(args: argparse.Namespace) -> int:
     try:
         result = run_training(params, args.train_index, args.out, val_index=args.val_index, init=args.init,
                               resume=args.resume, finetune=args.finetune, device=args.device,
-                              restart_if_changed=args.restart_if_changed)
+                              restart_if_changed=args.restart_if_changed, branch_from=args.branch_from)
     finally:
         cleanup_distributed()
     note = " (stopped by train.max_minutes)" if result.stopped_by_budget else ""

@@ -17,6 +17,7 @@ from __future__ import annotations
 import errno
 import json
 import random
+import shutil
 from pathlib import Path
 from typing import Any, Mapping
 
@@ -109,6 +110,23 @@ def remove_stale_temporaries(folder: str | Path) -> list[Path]:
     return removed
 
 
+def step_checkpoint_path(run_dir: str | Path, step: int) -> Path:
+    """``<run>/checkpoints/step_<N>.pt``: the kept copy of the checkpoint at step N (``train.keep_checkpoint_steps``)."""
+    return Path(run_dir) / "checkpoints" / f"step_{int(step)}.pt"
+
+
+def keep_copy(src: str | Path, dst: str | Path) -> Path:
+    """Copy a checkpoint atomically (temporary file, then rename), e.g. ``last.pt`` to a step's own file
+    that later checkpoints do not overwrite."""
+    dst = Path(dst)
+    try:
+        with open(src, "rb") as fin, atomic_write(dst, "wb") as fout:
+            shutil.copyfileobj(fin, fout, 1 << 22)
+    except OSError as exc:
+        raise CheckpointError(f"{dst}: could not keep a copy of {src} ({exc.strerror or exc})") from exc
+    return dst
+
+
 def last_checkpoint(run_dir: str | Path) -> Path | None:
     """``<run>/checkpoints/last.pt`` if it exists."""
     p = Path(run_dir) / "checkpoints" / LAST_NAME
@@ -133,7 +151,8 @@ def model_state_from_file(path: str | Path) -> dict[str, torch.Tensor]:
 # how it loads its images (workers, cache) or how its data files are made (that reaches a run
 # through its index), not what it computes.
 RESUME_FREE_PARAMS = (
-    "train.log_every_steps", "train.checkpoint_every_steps", "train.eval_every_epochs", "train.optimizer_impl",
+    "train.log_every_steps", "train.checkpoint_every_steps", "train.keep_checkpoint_steps", "train.eval_every_epochs",
+    "train.optimizer_impl",
     "train.eval_every_steps", "train.eval_max_images", "train.dvclive", "data.loader.num_workers",
     "data.loader.cache_gb", "data.prepare", "data.synthetic", "distributed", "evaluation", "workflow", "paths",
     "variants",

@@ -215,11 +215,15 @@ class Trainer:
         state = self.state_dict(elapsed)  # collective (RNG gather): every rank calls it
         if self.dist.is_main:
             ckpt_mod.save_checkpoint(self.checkpoint_path, state)
+            if self.global_step in self.s.keep_checkpoint_steps:
+                ckpt_mod.keep_copy(self.checkpoint_path, ckpt_mod.step_checkpoint_path(self.run_dir, self.global_step))
         barrier()
 
-    def load(self, path: str | Path, checkpoint: Mapping[str, Any] | None = None) -> None:
+    def load(self, path: str | Path, checkpoint: Mapping[str, Any] | None = None, branch: bool = False) -> None:
         """Restore a checkpoint written by :meth:`save` (call before :meth:`fit`); ``checkpoint`` is
-        its content when the caller has already loaded it."""
+        its content when the caller has already loaded it. ``branch``: the checkpoint is another run's
+        and this run may have other params (a paired ablation from that step); the schedule's
+        settings and the global batch must still be the same."""
         ckpt_mod.remove_stale_temporaries(Path(path).parent)
         ck = checkpoint if checkpoint is not None else ckpt_mod.load_checkpoint(path)
         b = ck["batch"]
@@ -234,7 +238,7 @@ class Trainer:
                 raise CheckpointError(f"{path}: written with train.{key}={saved.get(key)!r}, now {now!r}; "
                                       "resume with the settings of the interrupted run (or start a new run folder)")
         diff = ckpt_mod.resume_params_differences(ck.get("extra") or {}, self.extra_state)
-        if diff:
+        if diff and not branch:
             raise ckpt_mod.params_changed_error(path, diff)
         unwrap_model(self.model).load_state_dict(ck["model"])
         self.optimizer.load_state_dict(ck["optimizer"])
@@ -442,7 +446,8 @@ class Trainer:
                     lrs = [g["lr"] for g in self.optimizer.param_groups]
                     logger.step(self.global_step, epoch, s.epochs, losses, lrs[0], lrs[1] if len(lrs) > 1 else None,
                                 images=s.global_batch_size, grad_norm=gn)
-                    if self.step_in_epoch < self.steps_per_epoch and self.global_step % s.checkpoint_every_steps == 0:
+                    if self.step_in_epoch < self.steps_per_epoch and (self.global_step % s.checkpoint_every_steps == 0
+                                                                      or self.global_step in s.keep_checkpoint_steps):
                         self.save(elapsed())
                     if s.eval_every_steps and self.global_step % s.eval_every_steps == 0:
                         self._evaluate(logger, epoch)

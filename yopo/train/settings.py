@@ -42,6 +42,7 @@ class TrainSettings:
     ema_decay: float = 0.9997
     ema_load_at_drop: bool = False          # copy the EMA weights into the trained model at each lr drop
     checkpoint_every_steps: int = 500
+    keep_checkpoint_steps: Sequence[int] = ()  # also keep these steps' checkpoints as checkpoints/step_<N>.pt
     log_every_steps: int = 20
     eval_every_epochs: int = 1              # 0: only after the last epoch
     eval_every_steps: int = 0               # also every N optimizer steps (0: off); for learning curves
@@ -57,6 +58,7 @@ class TrainSettings:
         d = asdict(self)
         d["lr_drop_epochs"] = list(self.lr_drop_epochs)
         d["adam_betas"] = list(self.adam_betas)
+        d["keep_checkpoint_steps"] = list(self.keep_checkpoint_steps)
         return d
 
 
@@ -77,6 +79,7 @@ def settings_from_params(params: Mapping[str, Any], finetune: bool = False) -> T
         ema_enabled=bool(ema.get("enabled", False)), ema_decay=float(ema.get("decay", 0.9997)),
         ema_load_at_drop=bool(ema.get("load_at_drop", False)),
         checkpoint_every_steps=tr["checkpoint_every_steps"], log_every_steps=tr["log_every_steps"],
+        keep_checkpoint_steps=tuple(int(k) for k in tr.get("keep_checkpoint_steps", ())),
         eval_every_epochs=tr.get("eval_every_epochs", 1), eval_every_steps=tr.get("eval_every_steps", 0),
         max_minutes=tr.get("max_minutes"), budget_schedule=bool(tr.get("budget_schedule", False)),
         pose_loss_warmup_steps=int(tr.get("pose_loss_warmup_steps", 0)),

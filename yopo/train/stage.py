@@ -17,7 +17,7 @@ from typing import Any, Mapping, Sequence
 import torch
 from torch import nn
 
-from ..io import ConfigError
+from ..io import ConfigError, atomic_write
 from . import checkpoint as ckpt_mod
 from .checkpoint import CheckpointError
 from .distributed import DistInfo, barrier
@@ -61,7 +61,7 @@ def load_init_weights(model: nn.Module, path: str | Path) -> None:
 def run_training(params: Mapping[str, Any], train_index: Sequence[str], out: str | Path,
                  val_index: str | None = None, init: str | Path | None = None, resume: bool = False,
                  finetune: bool = False, device: str | None = None, log_stream: Any = None,
-                 restart_if_changed: bool = False) -> TrainResult:
+                 restart_if_changed: bool = False, branch_from: str | Path | None = None) -> TrainResult:
     """Train one stage from validated params (the body of ``python -m yopo train``).
 
     Args:
@@ -78,6 +78,11 @@ def run_training(params: Mapping[str, Any], train_index: Sequence[str], out: str
             folder) to ``<out>/superseded/<UTC time>/`` and train from the start (the Snakemake rules
             pass it: a params.yaml edit re-runs the job, which must then train the edited configuration).
         finetune: use ``finetune.*`` (epochs, lr, lr_drop_epochs) instead of ``train.*`` (RFT).
+        branch_from: start from another run's checkpoint (e.g. its ``checkpoints/step_<N>.pt``,
+            ``train.keep_checkpoint_steps``) with these params, which may differ from that run's
+            (the lr schedule's settings and the global batch may not): a paired ablation, both runs
+            sharing every step up to the checkpoint. The source run's metrics up to that step are
+            copied into ``out``. Ignored once ``out`` holds its own checkpoint (``resume`` continues it).
     """
     from ..categories import CATEGORY_SETS
     from ..data.dataset import build_dataset, collate_fn
@@ -113,14 +118,25 @@ def run_training(params: Mapping[str, Any], train_index: Sequence[str], out: str
             last, last_ck = None, None
         elif diff:
             raise ckpt_mod.params_changed_error(last, diff)
-    if finetune and init is None and last is None:
+    branch_ck = None
+    if branch_from is not None and last is None:
+        branch_ck = ckpt_mod.load_checkpoint(branch_from)
+        if dist_info.is_main:
+            _copy_metrics(Path(branch_from).parent.parent, out)
+            diff = ckpt_mod.resume_params_differences(branch_ck.get("extra") or {},
+                                                      {"params_json": params_json, "finetune": finetune})
+            shown = "; ".join(f"{k}: {a!r} -> {b!r}" for k, a, b in diff) or "none"
+            print(f"branching from {branch_from} at step {branch_ck['progress']['global_step']}; params changed: {shown}",
+                  file=log_stream, flush=True)
+        barrier()
+    if finetune and init is None and last is None and branch_ck is None:
         raise ConfigError("--finetune needs --init (the joint stage's model.pt)")
     # a one-epoch stage (the demo's RFT) reads each image once: a decoded-image cache would only fill
     train_set = build_dataset(list(train_index), dict(params), train=True, cache=settings.epochs > 1)
     cats = CATEGORY_SETS[train_set.category_set]
     seed_everything(settings.seed)  # identical initial weights on every rank
     model = build_model(params, cats.num_classes).to(dev)
-    if init is not None and last is None:
+    if init is not None and last is None and branch_ck is None:
         load_init_weights(model, init)
     criterion = build_criterion(params, cats.num_classes).to(dev)
     eval_fn = held_out_evaluator(params, val_index, dev, settings.batch_size_per_gpu) if val_index else None
@@ -132,6 +148,8 @@ def run_training(params: Mapping[str, Any], train_index: Sequence[str], out: str
                       eval_fn=eval_fn, extra_state=extra, log_stream=log_stream)
     if last is not None:
         trainer.load(last, checkpoint=last_ck)
+    elif branch_ck is not None:
+        trainer.load(branch_from, checkpoint=branch_ck, branch=True)  # type: ignore[arg-type]
     if dist_info.is_main:
         n_params = sum(p.numel() for p in model.parameters())
         trainer_log = log_stream
@@ -139,3 +157,13 @@ def run_training(params: Mapping[str, Any], train_index: Sequence[str], out: str
               f"{cats.num_classes} classes; {len(train_set)} training images from {', '.join(map(str, train_index))}",
               file=trainer_log, flush=True)
     return trainer.fit()
+
+
+def _copy_metrics(src_run: Path, out: Path) -> None:
+    """The source run's metric tables, for a branched run (its logger drops the rows after the branch step)."""
+    for name in ("train.tsv", "eval.tsv"):
+        src = src_run / "metrics" / name
+        if src.is_file():
+            (out / "metrics").mkdir(parents=True, exist_ok=True)
+            with atomic_write(out / "metrics" / name, "w") as fh:
+                fh.write(src.read_text())
