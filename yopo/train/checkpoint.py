@@ -111,7 +111,7 @@ def remove_stale_temporaries(folder: str | Path) -> list[Path]:
 
 
 def step_checkpoint_path(run_dir: str | Path, step: int) -> Path:
-    """``<run>/checkpoints/step_<N>.pt``: the kept copy of the checkpoint at step N (``train.keep_checkpoint_steps``)."""
+    """``<run>/checkpoints/step_<N>.pt``: the kept copy of step N's checkpoint (``train.keep_checkpoint_steps``)."""
     return Path(run_dir) / "checkpoints" / f"step_{int(step)}.pt"
 
 
@@ -151,10 +151,9 @@ def model_state_from_file(path: str | Path) -> dict[str, torch.Tensor]:
 # how it loads its images (workers, cache) or how its data files are made (that reaches a run
 # through its index), not what it computes.
 RESUME_FREE_PARAMS = (
-    "train.log_every_steps", "train.checkpoint_every_steps", "train.keep_checkpoint_steps", "train.eval_every_epochs",
-    "train.optimizer_impl",
-    "train.eval_every_steps", "train.eval_max_images", "train.dvclive", "data.loader.num_workers",
-    "data.loader.cache_gb", "data.prepare", "data.synthetic", "distributed", "evaluation", "workflow", "paths",
+    "train.log_every_steps", "train.checkpoint_every_steps", "train.keep_checkpoint_steps", "train.optimizer_impl",
+    "train.eval_every_epochs", "train.eval_every_steps", "train.eval_max_images", "train.dvclive",
+    "data.loader.num_workers", "data.loader.cache_gb", "data.prepare", "data.synthetic", "distributed", "evaluation", "workflow", "paths",
     "variants",
 )
 
