@@ -138,7 +138,8 @@ train:
   warmup_steps: 0             # linear lr warm-up over the first optimizer steps (DINO: none)
   ema: {enabled: false, decay: 0.9997,   # DINO use_ema=False; model.pt holds the EMA weights when on
         load_at_drop: false}  # true: at each lr drop the trained weights are replaced by the EMA's (the optimizer
-                              # state kept), so the low-lr phase starts from the average (Switch EMA, once per drop)
+                              # state kept), so the low-lr phase starts from the average (Li et al. 2024's
+                              # Switch EMA, at the drops only; docs/tiny_model.md: no gain on tiny)
   checkpoint_every_steps: 500 # plus one at every epoch end (checkpoints/last.pt, atomic)
   keep_checkpoint_steps: []   # also keep the checkpoints of these steps (checkpoints/step_N.pt), e.g. the step
                               # of an lr drop, to branch a paired ablation from it (yopo train --branch-from)
