@@ -17,7 +17,6 @@ from __future__ import annotations
 import errno
 import json
 import random
-import shutil
 from pathlib import Path
 from typing import Any, Mapping
 
@@ -115,18 +114,6 @@ def step_checkpoint_path(run_dir: str | Path, step: int) -> Path:
     return Path(run_dir) / "checkpoints" / f"step_{int(step)}.pt"
 
 
-def keep_copy(src: str | Path, dst: str | Path) -> Path:
-    """Copy a checkpoint atomically (temporary file, then rename), e.g. ``last.pt`` to a step's own file
-    that later checkpoints do not overwrite."""
-    dst = Path(dst)
-    try:
-        with open(src, "rb") as fin, atomic_write(dst, "wb") as fout:
-            shutil.copyfileobj(fin, fout, 1 << 22)
-    except OSError as exc:
-        raise CheckpointError(f"{dst}: could not keep a copy of {src} ({exc.strerror or exc})") from exc
-    return dst
-
-
 def last_checkpoint(run_dir: str | Path) -> Path | None:
     """``<run>/checkpoints/last.pt`` if it exists."""
     p = Path(run_dir) / "checkpoints" / LAST_NAME
@@ -196,9 +183,15 @@ def resume_params_differences(saved_extra: Mapping[str, Any], now_extra: Mapping
     return params_differences(json.loads(saved_json), json.loads(now_json), skip_sections=skip)
 
 
+def format_params_differences(diff: list[tuple[str, Any, Any]], limit: int | None = None) -> str:
+    """``key: old -> new`` for each difference (the first ``limit`` of them, then ``...``)."""
+    shown = diff if limit is None else diff[:limit]
+    return "; ".join(f"{k}: {a!r} -> {b!r}" for k, a, b in shown) + ("; ..." if len(diff) > len(shown) else "")
+
+
 def params_changed_error(path: str | Path, diff: list[tuple[str, Any, Any]]) -> CheckpointError:
     """The error of a resume refused for changed params, naming up to 8 of them with both values."""
-    shown = "; ".join(f"{k}: {a!r} -> {b!r}" for k, a, b in diff[:8]) + ("; ..." if len(diff) > 8 else "")
+    shown = format_params_differences(diff, limit=8)
     return CheckpointError(
         f"{path}: the interrupted run had other params ({len(diff)} differ: {shown}); resume with its "
         "params, or pass --restart-if-changed to set the old run aside and train from the start")

@@ -24,7 +24,7 @@ import torch
 from torch import nn
 from torch.utils.data import DataLoader, Dataset
 
-from ..io import ConfigError, YopoError, write_json_atomic
+from ..io import ConfigError, YopoError, copy_file_atomic, write_json_atomic
 from . import checkpoint as ckpt_mod
 from .checkpoint import CheckpointError, capture_rng_state, restore_rng_state, unwrap_model
 from .distributed import (DistInfo, ResumableDistributedSampler, SeededSampleDataset, all_reduce_sum, any_rank, max_over_ranks,
@@ -216,7 +216,7 @@ class Trainer:
         if self.dist.is_main:
             ckpt_mod.save_checkpoint(self.checkpoint_path, state)
             if self.global_step in self.s.keep_checkpoint_steps:
-                ckpt_mod.keep_copy(self.checkpoint_path, ckpt_mod.step_checkpoint_path(self.run_dir, self.global_step))
+                copy_file_atomic(self.checkpoint_path, ckpt_mod.step_checkpoint_path(self.run_dir, self.global_step))
         barrier()
 
     def load(self, path: str | Path, checkpoint: Mapping[str, Any] | None = None, branch: bool = False) -> None:
@@ -237,9 +237,10 @@ class Trainer:
             if saved.get(key) != now:
                 raise CheckpointError(f"{path}: written with train.{key}={saved.get(key)!r}, now {now!r}; "
                                       "resume with the settings of the interrupted run (or start a new run folder)")
-        diff = ckpt_mod.resume_params_differences(ck.get("extra") or {}, self.extra_state)
-        if diff and not branch:
-            raise ckpt_mod.params_changed_error(path, diff)
+        if not branch:  # a branch's changed params are its point (run_training prints them)
+            diff = ckpt_mod.resume_params_differences(ck.get("extra") or {}, self.extra_state)
+            if diff:
+                raise ckpt_mod.params_changed_error(path, diff)
         unwrap_model(self.model).load_state_dict(ck["model"])
         self.optimizer.load_state_dict(ck["optimizer"])
         self.scaler.load_state_dict(ck["scaler"])

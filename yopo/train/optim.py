@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import copy
 import itertools
-from typing import Any, Mapping
+from typing import Any, Iterator, Mapping
 
 import torch
 from torch import nn
@@ -89,14 +89,8 @@ class ModelEMA:
     def update(self, model: nn.Module) -> None:
         self.updates += 1
         d = min(self.decay, (1 + self.updates) / (10 + self.updates))
-        src = unwrap_model(model)
         avg, new = [], []
-        # parameters() and buffers() yield a shared tensor once, where the state dict lists it under
-        # every key that reaches it (DINO's shared heads: twice per decoder layer, which would apply
-        # the decay that many times per step); the EMA module is a deep copy, so the orders pair up
-        pairs = itertools.chain(zip(self.module.parameters(), src.parameters(), strict=True),
-                                zip(self.module.buffers(), src.buffers(), strict=True))
-        for v, s in pairs:
+        for v, s in self._pairs(model):
             s = s.detach()
             if v.dtype.is_floating_point:
                 avg.append(v)
@@ -113,11 +107,17 @@ class ModelEMA:
     def copy_to(self, model: nn.Module) -> None:
         """Overwrite ``model``'s weights and buffers with the average (``train.ema.load_at_drop``);
         the optimizer state and the average itself are left as they are."""
-        dst = unwrap_model(model)
-        pairs = itertools.chain(zip(dst.parameters(), self.module.parameters(), strict=True),
-                                zip(dst.buffers(), self.module.buffers(), strict=True))
-        for d, v in pairs:
-            d.copy_(v)
+        for v, m in self._pairs(model):
+            m.copy_(v)
+
+    def _pairs(self, model: nn.Module) -> Iterator[tuple[torch.Tensor, torch.Tensor]]:
+        """(average, model) tensor pairs, each tensor once: parameters() and buffers() yield a shared
+        tensor once, where the state dict lists it under every key that reaches it (DINO's shared
+        heads: twice per decoder layer, which would apply the decay that many times per step); the
+        EMA module is a deep copy, so the orders pair up."""
+        src = unwrap_model(model)
+        return itertools.chain(zip(self.module.parameters(), src.parameters(), strict=True),
+                               zip(self.module.buffers(), src.buffers(), strict=True))
 
     def state_dict(self) -> dict[str, Any]:
         return {"decay": self.decay, "updates": self.updates, "module": self.module.state_dict()}

@@ -17,7 +17,7 @@ from typing import Any, Mapping, Sequence
 import torch
 from torch import nn
 
-from ..io import ConfigError, atomic_write
+from ..io import ConfigError, copy_file_atomic
 from . import checkpoint as ckpt_mod
 from .checkpoint import CheckpointError
 from .distributed import DistInfo, barrier
@@ -125,7 +125,7 @@ def run_training(params: Mapping[str, Any], train_index: Sequence[str], out: str
             _copy_metrics(Path(branch_from).parent.parent, out)
             diff = ckpt_mod.resume_params_differences(branch_ck.get("extra") or {},
                                                       {"params_json": params_json, "finetune": finetune})
-            shown = "; ".join(f"{k}: {a!r} -> {b!r}" for k, a, b in diff) or "none"
+            shown = ckpt_mod.format_params_differences(diff) or "none"
             print(f"branching from {branch_from} at step {branch_ck['progress']['global_step']}; params changed: {shown}",
                   file=log_stream, flush=True)
         barrier()
@@ -165,5 +165,4 @@ def _copy_metrics(src_run: Path, out: Path) -> None:
         src = src_run / "metrics" / name
         if src.is_file():
             (out / "metrics").mkdir(parents=True, exist_ok=True)
-            with atomic_write(out / "metrics" / name, "w") as fh:
-                fh.write(src.read_text())
+            copy_file_atomic(src, out / "metrics" / name)
