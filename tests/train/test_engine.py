@@ -240,7 +240,7 @@ def test_cli_trains_tiny_yopo_end_to_end(tmp_path, tiny_index, capsys):
     b_args = [a if a != str(run) else str(branch) for a in args] + ["--set", "loss.depth=5.0"]
     assert main(b_args + ["--branch-from", str(run / "checkpoints" / "step_1.pt")]) == 0
     out = capsys.readouterr().out
-    assert "at step 1; params changed: loss.depth: 50.0 -> 5.0" in out and "resuming at step 1" in out
+    assert "at step 1; params changed: loss.depth: 50.0 -> 5.0" in out and "continuing the branch at step 1" in out
     rows = (branch / "metrics" / "train.tsv").read_text().splitlines()
     first = (run / "metrics" / "train.tsv").read_text().splitlines()
     assert rows[:2] == first[:2] and [int(r.split("\t")[0]) for r in rows[1:]] == [1, 2]

@@ -169,6 +169,7 @@ class Trainer:
         self._evaluated_at = -1
         self.eval_seconds = self.eval_cpu_seconds = self.cpu_before = 0.0
         self._resume_rng: dict[str, Any] | None = None
+        self._start_word = "resuming"  # the first log line's word for a loaded run ("continuing the branch")
         self.schedule.apply(self.optimizer, 0)
 
     # ------------------------------------------------------------------ checkpoints
@@ -263,6 +264,7 @@ class Trainer:
             self._resume_rng = None
             torch.manual_seed(self.s.seed + 1000003 * self.global_step + self.dist.rank)
         self.schedule.apply(self.optimizer, self.global_step)
+        self._start_word = "continuing the branch" if branch else "resuming"
 
     # ------------------------------------------------------------------ the loop
     def _loader(self, epoch: int, start_step: int) -> DataLoader:
@@ -404,7 +406,7 @@ class Trainer:
                 f"{self.accum} accumulation; device {self.device}"
                 + (f", AMP {s.amp_dtype}" if self.use_amp else "")
                 + (f"; time budget {s.max_minutes} min" if s.max_minutes is not None else "")
-                + (f"; resuming at step {self.global_step} (epoch {self.epoch + 1}, step {self.step_in_epoch})"
+                + (f"; {self._start_word} at step {self.global_step} (epoch {self.epoch + 1}, step {self.step_in_epoch})"
                    if self.global_step else ""))
         if self._resume_rng is not None:
             restore_rng_state(self._resume_rng)
