@@ -50,6 +50,16 @@ def curve_report(rows: list[dict], budget: float) -> dict:
     return checks
 
 
+def format_check(name: str, check: dict) -> str:
+    """One target line: each metric's reading against its target, e.g. ``target 20min (step 2000,
+    13.7 min): iou25 17.9 of 35, 10cm 23.0 of 50 -> NOT MET``."""
+    verdict = "MET" if check["met"] else "NOT MET"
+    if check.get("reached") is None:
+        return f"target {name}: no held-out evaluation within it -> {verdict}"
+    got = ", ".join(f"{k} {check['reached'][k]:.1f} of {v:g}" for k, v in check["targets"].items())
+    return f"target {name} (step {check['step']}, {check['at_minutes']:.1f} min): {got} -> {verdict}"
+
+
 def raw_end_reading(params: dict, run_dir: Path, val_index: str) -> dict:
     """Held-out metrics of the raw (non-EMA) weights in ``run_dir/checkpoints/last.pt``, read as the
     in-training evaluation reads (the run's params, post-processing and protocol), plus ``step``."""
@@ -114,7 +124,7 @@ def main(argv=None) -> int:
         print(f"  {float(r['minutes']):7.1f} {int(r['step']):6d}  " + "  ".join(f"{float(r.get(k, 'nan')):9.1f}" for k in SHOWN))
     checks = curve_report(rows, a.minutes)
     for name, c in checks.items():
-        print(f"  target {name}: {c.get('reached')} vs {c['targets']} -> {'MET' if c['met'] else 'NOT MET'}")
+        print("  " + format_check(name, c))
     report = {"variant": a.variant, "minutes_budget": a.minutes, "steps": res.global_step, "epochs": res.epochs_done,
               "curve": rows, "targets": checks, "overrides": overrides}
     if params["train"]["ema"]["enabled"]:

@@ -1,4 +1,5 @@
-"""benchmarks/bench_learning_curve.py reads the raw weights of an EMA run from its last checkpoint."""
+"""benchmarks/bench_learning_curve.py: the targets check on the curve, and the raw weights of an EMA run
+read from its last checkpoint."""
 
 from __future__ import annotations
 
@@ -45,3 +46,17 @@ def test_raw_end_reading_evaluates_the_checkpoint_weights_not_the_ema(bench, tmp
     assert (seen["step"], seen["epoch"], seen["training"], seen["grad"]) == (123, 5, False, False)
     for k, v in raw.state_dict().items():
         assert torch.equal(seen["state"][k], v), k
+
+
+def test_targets_read_the_last_evaluation_within_each_horizon(bench):
+    rows = [{"minutes": "13.7", "step": "2000", "iou25": "17.86", "10cm": "22.96"},
+            {"minutes": "20.4", "step": "3000", "iou25": "36.0", "10cm": "51.0"},  # inside the 0.5-min grace
+            {"minutes": "55.0", "step": "8000", "iou25": "50.0", "10cm": "59.9"}]
+    checks = bench.curve_report(rows, budget=60)
+    assert checks["20min"]["step"] == 3000 and checks["20min"]["met"]
+    assert checks["60min"]["reached"] == {"iou25": 50.0, "10cm": 59.9} and not checks["60min"]["met"]
+    assert bench.format_check("60min", checks["60min"]) == (
+        "target 60min (step 8000, 55.0 min): iou25 50.0 of 50, 10cm 59.9 of 60 -> NOT MET")
+    assert list(bench.curve_report(rows, budget=20)) == ["20min"]  # no 60-minute check in a 20-minute run
+    early = bench.curve_report([{"minutes": "25", "step": "10", "iou25": "1", "10cm": "1"}], budget=20)
+    assert bench.format_check("20min", early["20min"]) == "target 20min: no held-out evaluation within it -> NOT MET"
