@@ -19,7 +19,8 @@ command's params (a paired ablation of what follows step N: keep it with
 With ``train.ema.enabled`` the curve and ``model.pt`` are the EMA weights; the raw weights of the
 same run (``checkpoints/last.pt``) are then evaluated too and reported as ``raw_end`` (the
 targets are checked on the curve).
-Exit code 0 when the 60-minute targets are met, 1 otherwise (the figures are printed either way).
+Exit code 0 when every target the budget reaches is met (a 60-minute run: both horizons' targets;
+a 20-minute run: the 20-minute ones), 1 otherwise (the figures are printed either way).
 """
 
 from __future__ import annotations
