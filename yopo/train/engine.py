@@ -225,7 +225,9 @@ class Trainer:
         its content when the caller has already loaded it. ``branch``: the checkpoint is another run's
         and this run may have other params (a paired ablation from that step); the schedule's
         settings and the global batch must still be the same."""
-        ckpt_mod.remove_stale_temporaries(Path(path).parent)
+        # this run's leftovers only: a branch's checkpoint lies in another run's folder, whose writer
+        # may still be running (its temporary is then an unfinished checkpoint, not a leftover)
+        ckpt_mod.remove_stale_temporaries(self.checkpoint_path.parent)
         ck = checkpoint if checkpoint is not None else ckpt_mod.load_checkpoint(path)
         b = ck["batch"]
         if b["global"] != self.s.global_batch_size:
