@@ -152,7 +152,8 @@ GUARANTEES = """\
 - **Nothing half-written passes as done.** Every output is written to a temporary in the same folder,
   fsync'ed and renamed (`yopo.io.atomic_write`); a full disk raises `DiskFullError` and leaves the
   previous file (e.g. the last checkpoint) intact; temporaries of killed writers are removed by
-  `yopo.io.clean_stale_temps`, which keeps those of live writers (`tests/test_io.py`).
+  `yopo.io.clean_stale_temps`, which keeps those of live writers (`tests/test_io.py`; a resumed training
+  run's checkpoint folder: `tests/train/test_resume.py`).
 - **Interrupted work resumes.** Download, extraction, evaluation and table writing (default suite), and
   synthetic generation, preparation, training (bitwise-equal weights after `--resume`), prediction and
   the whole Snakemake data chain (`-m slow`) are killed with SIGKILL at a random time or just before

@@ -104,6 +104,24 @@ def make_trainer(run_dir, settings=None, step_fn=None, eval_fn=None, dist_info=N
                    eval_fn=eval_fn, dist_info=dist_info, log_stream=stream)
 
 
+def writer_temp(folder, name: str, alive: bool) -> Path:
+    """A temporary of ``yopo.io.atomic_write`` for ``folder/name``, as a writer leaves it while it
+    runs (``alive``: this process's) or after a SIGKILL (a process that has exited)."""
+    import subprocess
+
+    from yopo import io as yio
+
+    pid = os.getpid()
+    if not alive:
+        proc = subprocess.Popen([sys.executable, "-c", "pass"])
+        proc.wait()
+        pid = proc.pid
+    p = Path(folder) / f".{name}.{yio._HOST_TAG}{pid}.abcdefgh{yio.TEMP_MARKER}"
+    p.write_bytes(b"partial")
+    assert yio.is_temp_name(p.name)
+    return p
+
+
 def flat_params(model) -> torch.Tensor:
     return torch.cat([p.detach().reshape(-1) for p in model.parameters()])
 

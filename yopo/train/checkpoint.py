@@ -97,18 +97,6 @@ def load_checkpoint(path: str | Path) -> dict[str, Any]:
     return ckpt
 
 
-def remove_stale_temporaries(folder: str | Path) -> list[Path]:
-    """Delete temporary files a killed writer left behind (``.<name>.*.tmp`` of :func:`atomic_write`)."""
-    removed = []
-    for p in Path(folder).glob(".*.tmp"):
-        try:
-            p.unlink()
-            removed.append(p)
-        except FileNotFoundError:
-            pass
-    return removed
-
-
 def step_checkpoint_path(run_dir: str | Path, step: int) -> Path:
     """``<run>/checkpoints/step_<N>.pt``: the kept copy of step N's checkpoint (``train.keep_checkpoint_steps``)."""
     return Path(run_dir) / "checkpoints" / f"step_{int(step)}.pt"

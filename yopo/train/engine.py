@@ -24,7 +24,7 @@ import torch
 from torch import nn
 from torch.utils.data import DataLoader, Dataset
 
-from ..io import ConfigError, YopoError, copy_file_atomic, write_json_atomic
+from ..io import ConfigError, YopoError, clean_stale_temps, copy_file_atomic, write_json_atomic
 from . import checkpoint as ckpt_mod
 from .checkpoint import CheckpointError, capture_rng_state, restore_rng_state, unwrap_model
 from .distributed import (DistInfo, ResumableDistributedSampler, SeededSampleDataset, all_reduce_sum, any_rank, max_over_ranks,
@@ -225,9 +225,9 @@ class Trainer:
         its content when the caller has already loaded it. ``branch``: the checkpoint is another run's
         and this run may have other params (a paired ablation from that step); the schedule's
         settings and the global batch must still be the same."""
-        # this run's leftovers only: a branch's checkpoint lies in another run's folder, whose writer
-        # may still be running (its temporary is then an unfinished checkpoint, not a leftover)
-        ckpt_mod.remove_stale_temporaries(self.checkpoint_path.parent)
+        # this run's leftovers only, and only those of dead writers: a branch's checkpoint lies in
+        # another run's folder, and a second process writing here would lose its unfinished file
+        clean_stale_temps(self.checkpoint_path.parent, recursive=False)
         ck = checkpoint if checkpoint is not None else ckpt_mod.load_checkpoint(path)
         b = ck["batch"]
         if b["global"] != self.s.global_batch_size:
