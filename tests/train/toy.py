@@ -104,22 +104,34 @@ def make_trainer(run_dir, settings=None, step_fn=None, eval_fn=None, dist_info=N
                    eval_fn=eval_fn, dist_info=dist_info, log_stream=stream)
 
 
+_KILLED_WRITER = """
+import os, signal, sys
+from yopo.io import atomic_write
+with atomic_write(sys.argv[1]) as fh:
+    fh.write(b"partial")
+    fh.flush()
+    os.kill(os.getpid(), signal.SIGKILL)
+"""
+
+
 def writer_temp(folder, name: str, alive: bool) -> Path:
-    """A temporary of ``yopo.io.atomic_write`` for ``folder/name``, as a writer leaves it while it
-    runs (``alive``: this process's) or after a SIGKILL (a process that has exited)."""
+    """The temporary of ``yopo.io.atomic_write`` for ``folder/name``: one that a child process left
+    when it was SIGKILLed mid-write, or (``alive``) one this process is still writing."""
     import subprocess
+    import tempfile
 
     from yopo import io as yio
 
-    pid = os.getpid()
-    if not alive:
-        proc = subprocess.Popen([sys.executable, "-c", "pass"])
-        proc.wait()
-        pid = proc.pid
-    p = Path(folder) / f".{name}.{yio._HOST_TAG}{pid}.abcdefgh{yio.TEMP_MARKER}"
-    p.write_bytes(b"partial")
-    assert yio.is_temp_name(p.name)
-    return p
+    folder = Path(folder)
+    if alive:  # atomic_write's own naming call, in this (live) process
+        fd, tmp = tempfile.mkstemp(prefix=yio._temp_prefix(name, ""), suffix=yio.TEMP_MARKER, dir=folder)
+        os.close(fd)
+        return Path(tmp)
+    before = set(folder.iterdir())
+    proc = subprocess.run([sys.executable, "-c", _KILLED_WRITER, str(folder / name)], cwd=ROOT)
+    assert proc.returncode == -signal.SIGKILL
+    (left,) = [p for p in set(folder.iterdir()) - before if yio.is_temp_name(p.name)]
+    return left
 
 
 def flat_params(model) -> torch.Tensor:
