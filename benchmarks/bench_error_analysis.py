@@ -133,6 +133,12 @@ def main(argv=None) -> int:
                     help="2D NMS at this IoU; 0 turns it off (default: the checkpoint's evaluation.nms_iou)")
     ap.add_argument("--nms-class-wise", default=None, action=argparse.BooleanOptionalAction,
                     help="NMS only within a class (default: the checkpoint's evaluation.nms_class_wise)")
+    ap.add_argument("--top-n", type=int, default=None,
+                    help="(query, class) pairs kept per image, before any NMS as in DINO's PostProcess (default: "
+                         "the checkpoint's evaluation.top_n); under nocs, fewer drop the missed GTs from the pose "
+                         "APs (docs/tiny_model.md)")
+    ap.add_argument("--score-threshold", type=float, default=None,
+                    help="drop detections scored lower (default: the checkpoint's evaluation.score_threshold)")
     a = ap.parse_args(argv)
     sys.path.insert(0, str(REPO))
     import torch
@@ -143,7 +149,8 @@ def main(argv=None) -> int:
     if a.threads:
         torch.set_num_threads(a.threads)
     predictor = Predictor.from_checkpoint(a.checkpoint, a.params, a.variant, device="cpu", selection=a.selection,
-                                          nms_iou=a.nms_iou, nms_class_wise=a.nms_class_wise)
+                                          nms_iou=a.nms_iou, nms_class_wise=a.nms_class_wise, top_n=a.top_n,
+                                          score_threshold=a.score_threshold)
     records, index = predict_index(predictor, a.index, limit=a.max_images, log=lambda s: print(s, file=sys.stderr))
     for i, rec in enumerate(records):
         rec["gt_boxes"] = index[i].box_direct

@@ -229,6 +229,13 @@ def test_error_analysis_benchmark_reports_every_table_on_an_index(checkpoint, te
                        "--nms-iou", "0.5"]) == 0
     with_nms = json.loads(out.read_text())["breakdown"]
     assert with_nms["n_pred"] < rep["breakdown"]["n_pred"]
+    # the read-out options reach the predictor: at most --top-n detections per image, none below the threshold
+    assert bench.main(["--checkpoint", str(checkpoint), "--index", str(test_index), "--json", str(out),
+                       "--top-n", "3"]) == 0
+    assert json.loads(out.read_text())["breakdown"]["n_pred"] == 3 * len(index)
+    assert bench.main(["--checkpoint", str(checkpoint), "--index", str(test_index), "--json", str(out),
+                       "--score-threshold", "1.01"]) == 0
+    assert json.loads(out.read_text())["breakdown"]["n_pred"] == 0
     printed = capsys.readouterr().out
     assert "| model |" in printed and "| top K |" in printed and "false positives" in printed
     assert "depth error sources" in printed and "class-mean size" in printed
