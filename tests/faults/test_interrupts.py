@@ -150,6 +150,11 @@ def tree(root: Path) -> dict[str, object]:
             if p.is_file() or p.is_symlink()}
 
 
+def without_snakemake_marker(files: dict[str, object]) -> dict[str, object]:
+    """``tree`` output without Snakemake's ``.snakemake_timestamp`` markers of directory outputs."""
+    return {k: v for k, v in files.items() if Path(k).name != ".snakemake_timestamp"}
+
+
 def temps_under(root: Path) -> list[Path]:
     return [p for p in root.rglob("*") if ".tmp" in p.name or p.name.endswith(".part")]
 
@@ -517,10 +522,13 @@ def test_snakemake_chain_killed_and_rerun(tmp_path):
         # The kill fell between a job's end and Snakemake's bookkeeping: Snakemake cannot know the
         # outputs are complete and asks for --rerun-incomplete. They must be complete (atomic writes):
         flagged = res.stderr.split("Incomplete files:", 1)[1].strip().split("\n\n", 1)[0].split()
+        # Snakemake writes a directory output's `.snakemake_timestamp` marker after the job, so a kill
+        # in that window leaves our data complete and only Snakemake's marker missing.
         for rel in flagged:
             p = run / rel
             if p.exists():
-                assert tree(p) == tree(ref / rel), f"{rel} is flagged incomplete and differs from the reference"
+                assert without_snakemake_marker(tree(p)) == without_snakemake_marker(tree(ref / rel)), \
+                    f"{rel} is flagged incomplete and differs from the reference"
         res = _snakemake(run, "--rerun-incomplete")
     assert res.returncode == 0, f"killed after {delay:.1f} s: re-run failed:\n{res.stderr[-3000:]}"
     assert_resumed_equal(reference, run / SNAKE_TARGET, f"Snakemake chain killed after {delay:.1f} s of {wall:.1f} s")
