@@ -13,7 +13,7 @@ import torch
 from yopo.io import safe_torch_load
 from yopo.train.logging import read_eval_table, read_summary
 
-from .toy import ToyStep, flat_params, make_trainer, toy_settings, writer_temp
+from .toy import ToyStep, flat_params, killed_writer_temp, make_trainer, toy_settings
 
 
 def test_trainer_scales_the_pose_weights_until_the_lr_drop(tmp_path):
@@ -165,7 +165,7 @@ def test_ema_load_at_drop_starts_the_low_lr_phase_from_the_average(tmp_path):
     assert kept["progress"]["global_step"] == 6 and kept["progress"]["drops_applied"] == 0
     assert safe_torch_load(tmp_path / "control" / "checkpoints" / "step_3.pt")["progress"]["global_step"] == 3
     # a leftover in the source run's folder: this run's load must not clean another run's folder
-    leftover = writer_temp(tmp_path / "control" / "checkpoints", "last.pt", alive=False)
+    leftover = killed_writer_temp(tmp_path / "control" / "checkpoints", "last.pt")
     branched = make_trainer(tmp_path / "branched", s)
     branched.load(tmp_path / "control" / "checkpoints" / "step_6.pt", branch=True)
     assert leftover.exists()  # a branch leaves the source run's files alone

@@ -17,7 +17,7 @@ from yopo.io import safe_torch_load
 from yopo.train import checkpoint as ckpt_mod
 from yopo.train.checkpoint import CheckpointError, last_checkpoint, load_checkpoint
 
-from .toy import make_trainer, toy_settings, writer_temp
+from .toy import killed_writer_temp, live_writer_temp, make_trainer, toy_settings
 
 TOY = Path(__file__).with_name("toy.py")
 ENV = {**os.environ, "OMP_NUM_THREADS": "1", "PYTHONPATH": str(TOY.parents[2])}
@@ -93,12 +93,12 @@ def test_killed_writer_leaves_previous_checkpoint_and_stale_temp_is_cleaned(tmp_
     tr = make_trainer(tmp_path, toy_settings(epochs=1))
     tr.fit()
     last = last_checkpoint(tmp_path)
-    stale = writer_temp(last.parent, "last.pt", alive=False)  # what a SIGKILL during atomic_write leaves
-    live = writer_temp(last.parent, "metrics.json", alive=True)  # a writer still running: not a leftover
+    stale = killed_writer_temp(last.parent, "last.pt")  # what a SIGKILL during atomic_write leaves
     again = make_trainer(tmp_path, toy_settings(epochs=2))
     again.s.epochs = 1
-    again.load(last)
-    assert not stale.exists() and live.exists() and again.global_step == 6
+    with live_writer_temp(last.parent, "metrics.json") as live:  # a writer still running: not a leftover
+        again.load(last)
+        assert not stale.exists() and live.exists() and again.global_step == 6
 
 
 def test_params_differences_names_changed_keys_and_ignores_free_ones():

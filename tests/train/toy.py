@@ -9,11 +9,13 @@ Run as a script it trains one stage: ``python tests/train/toy.py RUN_DIR [--kill
 from __future__ import annotations
 
 import argparse
+import contextlib
 import os
 import random
 import signal
 import sys
 from pathlib import Path
+from typing import Iterator
 
 import numpy as np
 import torch
@@ -114,24 +116,37 @@ with atomic_write(sys.argv[1]) as fh:
 """
 
 
-def writer_temp(folder, name: str, alive: bool) -> Path:
-    """The temporary of ``yopo.io.atomic_write`` for ``folder/name``: one that a child process left
-    when it was SIGKILLed mid-write, or (``alive``) one this process is still writing."""
-    import subprocess
-    import tempfile
+def _new_temp(folder: Path, before: set[Path]) -> Path:
+    from yopo.io import is_temp_name
 
-    from yopo import io as yio
+    (left,) = [p for p in set(folder.iterdir()) - before if is_temp_name(p.name)]
+    return left
+
+
+def killed_writer_temp(folder, name: str) -> Path:
+    """The temporary of ``yopo.io.atomic_write`` for ``folder/name`` that a child process left when it
+    was SIGKILLed mid-write."""
+    import subprocess
 
     folder = Path(folder)
-    if alive:  # atomic_write's own naming call, in this (live) process
-        fd, tmp = tempfile.mkstemp(prefix=yio._temp_prefix(name, ""), suffix=yio.TEMP_MARKER, dir=folder)
-        os.close(fd)
-        return Path(tmp)
     before = set(folder.iterdir())
     proc = subprocess.run([sys.executable, "-c", _KILLED_WRITER, str(folder / name)], cwd=ROOT)
     assert proc.returncode == -signal.SIGKILL
-    (left,) = [p for p in set(folder.iterdir()) - before if yio.is_temp_name(p.name)]
-    return left
+    return _new_temp(folder, before)
+
+
+@contextlib.contextmanager
+def live_writer_temp(folder, name: str) -> Iterator[Path]:
+    """The temporary of a ``yopo.io.atomic_write`` of ``folder/name`` that this (live) process is still
+    writing, for the ``with`` block (renamed into place at its end)."""
+    from yopo.io import atomic_write
+
+    folder = Path(folder)
+    before = set(folder.iterdir())
+    with atomic_write(folder / name) as fh:
+        fh.write(b"partial")
+        fh.flush()
+        yield _new_temp(folder, before)
 
 
 def flat_params(model) -> torch.Tensor:
