@@ -36,6 +36,24 @@ def test_two_gloo_processes_match_one_process(tmp_path):
     assert (tmp_path / "ddp" / "checkpoints" / "last.pt").is_file()
 
 
+def test_two_gloo_processes_with_accumulation_match_one_big_batch(tmp_path):
+    # box-count normalised losses (the real step function and criterion) over 2 processes x 2
+    # accumulation steps of 1 image: the step's box count is all-reduced over the processes
+    common = ["--detection", "--global-batch", "4", "--epochs", "1"]
+    ddp = subprocess.run(
+        [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node=2", str(TOY),
+         str(tmp_path / "ddp"), "--ddp", *common, "--per-gpu", "1", "--out", str(tmp_path / "ddp.pt")],
+        env=ENV, capture_output=True, text=True, timeout=300)
+    assert ddp.returncode == 0, ddp.stdout[-2000:] + ddp.stderr[-4000:]
+    assert "1 per process x 2 process(es) x 2 accumulation" in ddp.stdout
+    single = subprocess.run([sys.executable, str(TOY), str(tmp_path / "one"), *common, "--per-gpu", "4",
+                             "--out", str(tmp_path / "one.pt")], env=ENV, capture_output=True, text=True, timeout=300)
+    assert single.returncode == 0, single.stderr
+    assert "4 per process x 1 process(es) x 1 accumulation" in single.stdout
+    a, b = torch.load(tmp_path / "ddp.pt"), torch.load(tmp_path / "one.pt")
+    assert torch.allclose(a, b, rtol=0, atol=1e-6), (a - b).abs().max()
+
+
 def test_sampler_shards_equal_one_big_batch():
     n, world, per = 22, 2, 3
     one = ResumableDistributedSampler(n, 1, 0, seed=5)

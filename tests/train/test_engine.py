@@ -13,7 +13,8 @@ import torch
 from yopo.io import safe_torch_load
 from yopo.train.logging import read_eval_table, read_summary
 
-from .toy import ToyStep, flat_params, killed_writer_temp, make_trainer, toy_settings
+from .toy import (ToyStep, detection_step, flat_params, killed_writer_temp, make_detection_trainer, make_trainer,
+                  toy_settings)
 
 
 def test_trainer_scales_the_pose_weights_until_the_lr_drop(tmp_path):
@@ -81,6 +82,26 @@ def test_accumulation_equals_the_big_batch(tmp_path):
     assert a.accum == 2 and b.accum == 1
     a.fit(), b.fit()
     assert torch.allclose(flat_params(a.raw_model), flat_params(b.raw_model), atol=1e-6)
+
+def test_accumulation_equals_the_big_batch_with_box_normalised_losses(tmp_path):
+    # the criterion divides by the batch's box count, and the micro-batches hold 2-8 boxes: only
+    # re-weighing them by their counts (YopoStep.accumulation_weights) gives the big batch's steps
+    def train(name, per_gpu, step_fn=None):
+        tr = make_detection_trainer(tmp_path / name, toy_settings(batch_size_per_gpu=per_gpu, global_batch_size=4,
+                                                                  eval_every_epochs=0),
+                                    step_fn=step_fn, stream=io.StringIO())
+        tr.fit()
+        return tr.accum, flat_params(tr.raw_model)
+
+    class MeanOfMicroBatches(type(detection_step())):
+        accumulation_weights = None
+
+    (accum_big, big), (accum, weighed) = train("big", 4), train("weighed", 2)
+    _, mean = train("mean", 2, MeanOfMicroBatches(detection_step().criterion, "cpu"))
+    assert (accum_big, accum) == (1, 2)
+    assert torch.allclose(weighed, big, rtol=0, atol=1e-6), (weighed - big).abs().max()
+    assert not torch.allclose(mean, big, rtol=0, atol=1e-4)
+
 
 def test_loader_workers_change_nothing_but_speed(tmp_path):
     # tiny loads in the training process (num_workers 0) and the paper's configs in workers: both

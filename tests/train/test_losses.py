@@ -13,6 +13,7 @@ from yopo.geometry.rotations import random_rotation, rot_y
 from yopo.model.denoising import dn_positive_indices
 from yopo.train.losses import (
     SetCriterion,
+    accumulation_weights,
     build_criterion,
     sigmoid_focal_loss,
     split_by_stage,
@@ -107,6 +108,35 @@ def test_pose_terms_match_definitions_and_cw_uses_gt_slice():
     out_ca = _perfect_stage(tg, 4, rng, s=1)
     ld_ca = crit(out_ca, tg)
     assert float(ld_ca["loss_scale"]) < 1e-6
+
+
+def test_accumulation_weights_turn_micro_batches_into_the_big_batch():
+    rng = np.random.default_rng(3)
+    tg = [_targets(rng, 1), _targets(rng, 5)]
+    out = _perfect_stage(tg, 8, rng)
+    out["pred_boxes"] = out["pred_boxes"] + 0.02 * torch.rand_like(out["pred_boxes"])
+    out["pred_depth"] = out["pred_depth"] + 0.1 * torch.rand_like(out["pred_depth"])
+    out["pred_logits"] = out["pred_logits"] + torch.randn_like(out["pred_logits"])
+    leaves = {k: v.clone().requires_grad_(True) for k, v in out.items()}
+    crit = _crit()
+
+    def grads(*micro_batches_and_weights):
+        total = sum(w * total_loss(crit({k: v[idx] for k, v in leaves.items()}, [tg[i] for i in idx]), crit.weight_dict)
+                    for idx, w in micro_batches_and_weights)
+        return torch.cat([g.reshape(-1) for g in torch.autograd.grad(total, list(leaves.values()), allow_unused=True)
+                          if g is not None])
+
+    big = grads(([0, 1], 1.0))
+    weights = accumulation_weights([[tg[0]], [tg[1]]], "cpu")
+    assert weights == pytest.approx([1 / 6, 5 / 6], abs=1e-12)
+    assert torch.allclose(grads(([0], weights[0]), ([1], weights[1])), big, rtol=1e-5, atol=1e-6)
+    # the mean of the two micro-batches weighs the lone box of image 0 five times as much
+    assert not torch.allclose(grads(([0], 0.5), ([1], 0.5)), big, rtol=1e-3, atol=1e-4)
+    # num_boxes is at least 1 per batch, as DINO's: images without boxes keep their classification loss
+    empty = {k: v[:0] for k, v in tg[0].items()}
+    assert accumulation_weights([[empty], [empty]], "cpu") == [1.0, 1.0]
+    assert accumulation_weights([[empty], [tg[1]]], "cpu") == pytest.approx([1 / 5, 1.0])
+    assert accumulation_weights([[tg[0], tg[1]]], "cpu") == [1.0]
 
 
 def test_normalised_by_num_boxes():

@@ -91,6 +91,61 @@ class ToyStep:
         return total, terms
 
 
+class ToyDetectionDataset(Dataset):
+    """Images with 1-4 boxes each (the count varies, so gradient accumulation must re-weigh the
+    micro-batches by their box counts), in the ``(image, mask, target)`` form of the real data."""
+
+    num_classes = 3
+
+    def __init__(self, n: int = 24, size: int = 8) -> None:
+        g = torch.Generator().manual_seed(321)
+        self.x = torch.randn(n, 3, size, size, generator=g)
+        self.targets = []
+        for i in range(n):
+            k = 1 + (i * 7) % 4
+            centres = 0.3 + 0.4 * torch.rand(k, 2, generator=g)
+            self.targets.append({"labels": torch.randint(0, self.num_classes, (k,), generator=g),
+                                 "boxes": torch.cat([centres, 0.1 + 0.2 * torch.rand(k, 2, generator=g)], 1),
+                                 "K": torch.eye(3), "size_hw": torch.tensor([size, size])})
+
+    def __len__(self) -> int:
+        return len(self.x)
+
+    def __getitem__(self, i: int):
+        return self.x[i], torch.zeros(self.x.shape[-2:], dtype=torch.bool), self.targets[i]
+
+
+def detection_collate(items):
+    images, masks, targets = zip(*items)
+    return torch.stack(images), torch.stack(masks), list(targets)
+
+
+class ToyDetector(nn.Module):
+    """Query logits and boxes from pooled features: the outputs :class:`SetCriterion` reads."""
+
+    def __init__(self, queries: int = 6, num_classes: int = ToyDetectionDataset.num_classes) -> None:
+        super().__init__()
+        self.backbone = nn.Sequential(nn.Conv2d(3, 4, 3, padding=1), nn.GroupNorm(2, 4), nn.ReLU())
+        self.head = nn.Linear(4, queries * (num_classes + 4))
+        self.queries, self.num_classes = queries, num_classes
+
+    def forward(self, images, masks, intrinsics, image_sizes, targets):
+        out = self.head(self.backbone(images).mean((2, 3))).view(len(images), self.queries, self.num_classes + 4)
+        return {"pred_logits": out[..., :self.num_classes], "pred_boxes": out[..., self.num_classes:].sigmoid()}
+
+
+def detection_step():
+    """The real :class:`YopoStep` over DINO's detection losses (no pose, no denoising queries)."""
+    from yopo.train.losses import SetCriterion
+    from yopo.train.matcher import HungarianMatcher6D
+    from yopo.train.step import YopoStep
+
+    weights = {"cls": 1.0, "bbox": 5.0, "giou": 2.0}
+    crit = SetCriterion(ToyDetectionDataset.num_classes, HungarianMatcher6D(use_3d_costs=False), weights,
+                        num_decoder_layers=1, pose=False, with_interm=False, with_dn=False)
+    return YopoStep(crit, "cpu")
+
+
 def toy_settings(**kw) -> TrainSettings:
     base = dict(epochs=3, lr=1e-2, lr_backbone=1e-3, weight_decay=1e-4, clip_max_norm=0.1, lr_drop_epochs=(2,),
                 global_batch_size=4, batch_size_per_gpu=2, amp=False, seed=7, num_workers=0,
@@ -104,6 +159,13 @@ def make_trainer(run_dir, settings=None, step_fn=None, eval_fn=None, dist_info=N
     model = ToyModel(noise)
     return Trainer(model, step_fn or ToyStep(), ToyDataset(n), collate, settings or toy_settings(), run_dir,
                    eval_fn=eval_fn, dist_info=dist_info, log_stream=stream)
+
+
+def make_detection_trainer(run_dir, settings, step_fn=None, dist_info=None, n=24, stream=None):
+    """A trainer of :class:`ToyDetector` with the real step function and criterion."""
+    torch.manual_seed(0)
+    return Trainer(ToyDetector(), step_fn or detection_step(), ToyDetectionDataset(n), detection_collate, settings,
+                   run_dir, dist_info=dist_info, log_stream=stream)
 
 
 _KILLED_WRITER = """
@@ -164,6 +226,8 @@ def main(argv=None) -> int:
     ap.add_argument("--per-gpu", type=int, default=2)
     ap.add_argument("--global-batch", type=int, default=4)
     ap.add_argument("--noise", type=float, default=0.01)
+    ap.add_argument("--detection", action="store_true",
+                    help="train ToyDetector with the real step function and criterion (box-count normalised)")
     ap.add_argument("--out", default=None, help="write the final flat parameters here (torch.save)")
     a = ap.parse_args(argv)
     torch.set_num_threads(1)
@@ -172,7 +236,10 @@ def main(argv=None) -> int:
     info = init_distributed("cpu") if a.ddp else None
     s = toy_settings(epochs=a.epochs, num_workers=a.workers, batch_size_per_gpu=a.per_gpu,
                      global_batch_size=a.global_batch)
-    tr = make_trainer(a.run_dir, s, ToyStep(kill_at=a.kill_at), dist_info=info, noise=a.noise)
+    if a.detection:
+        tr = make_detection_trainer(a.run_dir, s, dist_info=info)
+    else:
+        tr = make_trainer(a.run_dir, s, ToyStep(kill_at=a.kill_at), dist_info=info, noise=a.noise)
     if a.resume and last_checkpoint(a.run_dir):
         tr.load(last_checkpoint(a.run_dir))
     tr.fit()

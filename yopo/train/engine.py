@@ -303,7 +303,16 @@ class Trainer:
                 f"Lower train.batch_size_per_gpu (e.g. to {half}) and keep train.global_batch_size="
                 f"{self.s.global_batch_size}: gradient accumulation is derived and grows to "
                 f"{self.s.global_batch_size // (half * w) if self.s.global_batch_size % (half * w) == 0 else '?'} steps, "
-                "so the optimisation is unchanged; or lower train.input_size / use a smaller backbone.")
+                "so each step still sees the same global batch; or lower train.input_size / use a smaller backbone.")
+
+    def _micro_batch_weights(self, batches: list[Any]) -> list[float]:
+        """The factor on each micro-batch's loss: ``step_fn.accumulation_weights`` where the step
+        function normalises by something that varies between batches (YOPO's box count), else the
+        mean (``1 / accumulation``). All micro-batches of the step are loaded first for it."""
+        weigh = getattr(self.step_fn, "accumulation_weights", None)
+        if self.accum == 1 or weigh is None:
+            return [1.0 / self.accum] * self.accum
+        return list(weigh(batches))
 
     def _train_step(self, it: Iterable, epoch: int, lr_dropped: bool) -> tuple[dict[str, float], float | None]:
         """One optimizer step; ``lr_dropped``: the schedule has had its first drop (pose_loss_scale_before_drop)."""
@@ -313,20 +322,21 @@ class Trainer:
                                                         self.s.pose_loss_warmup_start,
                                                         self.s.pose_loss_scale_before_drop, lr_dropped)
         sums: dict[str, float] = {}
-        for micro in range(self.accum):
-            batch = next(it)  # type: ignore[call-overload]
+        batches = [next(it) for _ in range(self.accum)]  # type: ignore[call-overload]
+        weights = self._micro_batch_weights(batches)
+        for micro, (batch, weight) in enumerate(zip(batches, weights)):
             sync = (micro == self.accum - 1) or not self.dist.enabled
             ctx = contextlib.nullcontext() if sync else self.model.no_sync()  # type: ignore[operator]
             with ctx:
                 with _autocast(self.device, self.use_amp, self.s.amp_dtype):
                     total, terms = self.step_fn(self.model, batch)
                 self._check_finite(total, terms, epoch)
-                self.scaler.scale(total / self.accum).backward()
-            sums["loss"] = sums.get("loss", 0.0) + float(total.detach()) / self.accum
+                self.scaler.scale(total * weight).backward()
+            sums["loss"] = sums.get("loss", 0.0) + float(total.detach()) * weight
             keep = getattr(self.step_fn, "log_filter", None)
             for k, v in terms.items():
                 if keep is None or keep(k):
-                    sums[k] = sums.get(k, 0.0) + float(v.detach()) / self.accum
+                    sums[k] = sums.get(k, 0.0) + float(v.detach()) * weight
         self.scaler.unscale_(self.optimizer)
         params = [p for g in self.optimizer.param_groups for p in g["params"]]
         if self.s.clip_max_norm > 0:

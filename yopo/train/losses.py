@@ -36,7 +36,8 @@ stacked and computed together (:meth:`SetCriterion.group_losses`), as the matche
 time, with a third of the operations, which made a tiny CPU step 1.11x faster.
 
 num_boxes is the batch's GT count, all-reduced and divided by the world size when
-``torch.distributed`` is initialised, at least 1 (as DINO).  Keys in ``weight_dict`` a batch
+``torch.distributed`` is initialised, at least 1 (as DINO); with gradient accumulation,
+:func:`accumulation_weights` re-weighs the micro-batches to the step's box count.  Keys in ``weight_dict`` a batch
 does not produce (no DN queries, no GT) are filled with zeros so logs keep their columns.
 """
 
@@ -59,6 +60,7 @@ __all__ = [
     "POSE_TERMS",
     "is_pose_term",
     "SetCriterion",
+    "accumulation_weights",
     "sigmoid_focal_loss",
     "total_loss",
     "split_by_stage",
@@ -89,12 +91,39 @@ def _focal_terms(logits: Tensor, targets: Tensor, alpha: float, gamma: float) ->
     return loss
 
 
-def _num_boxes(targets: Sequence[Mapping[str, Tensor]], device: torch.device) -> float:
-    n = torch.as_tensor([float(sum(int(t["labels"].numel()) for t in targets))], device=device)
+def _mean_over_ranks(counts: Sequence[float], device: torch.device) -> list[float]:
+    """``counts`` summed over the ``torch.distributed`` ranks and divided by the world size (as
+    float32, the arithmetic of DINO's ``num_boxes``); unchanged when not distributed."""
+    n = torch.as_tensor([float(c) for c in counts], dtype=torch.float32, device=device)
     if torch.distributed.is_available() and torch.distributed.is_initialized():
         torch.distributed.all_reduce(n)
         n = n / torch.distributed.get_world_size()
-    return max(float(n.item()), 1.0)
+    return [float(v) for v in n.tolist()]
+
+
+def _box_count(targets: Sequence[Mapping[str, Tensor]]) -> int:
+    return sum(int(t["labels"].numel()) for t in targets)
+
+
+def _num_boxes(targets: Sequence[Mapping[str, Tensor]], device: torch.device) -> float:
+    return max(_mean_over_ranks([_box_count(targets)], device)[0], 1.0)
+
+
+def accumulation_weights(micro_targets: Sequence[Sequence[Mapping[str, Tensor]]], device: torch.device | str) -> list[float]:
+    """The factor on each micro-batch's total loss of one optimizer step with gradient accumulation.
+
+    :class:`SetCriterion` divides a batch's losses by its own ``num_boxes``.  One big batch divides
+    the sum over all its images by the box count of all of them, so averaging the micro-batches'
+    losses (``1 / accumulation``) would weigh a box of a micro-batch with few boxes more than one
+    of a crowded micro-batch.  With micro-batch m's ``num_boxes`` n_m (over the ranks, at least 1,
+    as the criterion computes it) and the step's N = max(sum of the n_m before the clamp, 1), the
+    factor n_m / N makes the accumulated gradient the big batch's (exactly so without denoising
+    queries, whose group count depends on the batch).  Every rank gets the same factors.
+    """
+    device = torch.device(device)
+    counts = _mean_over_ranks([_box_count(t) for t in micro_targets], device)
+    step = max(sum(counts), 1.0)
+    return [max(c, 1.0) / step for c in counts]
 
 
 def _batch_targets(targets: Sequence[Mapping[str, Tensor]], device: torch.device, pose: bool) -> dict[str, Tensor]:

@@ -5,7 +5,7 @@ does not know about poses, which keeps it testable with tiny stand-ins.
 
 from __future__ import annotations
 
-from typing import Any
+from typing import Any, Sequence
 
 import torch
 from torch import nn
@@ -56,6 +56,14 @@ class YopoStep:
         from .losses import DETECTION_TERMS, POSE_TERMS
 
         return key in DETECTION_TERMS or key in POSE_TERMS
+
+    def accumulation_weights(self, batches: Sequence[Any]) -> list[float]:
+        """The factor on each micro-batch's total of one optimizer step: its box count over the
+        step's (:func:`yopo.train.losses.accumulation_weights`), so that accumulation gives the big
+        batch's gradient where ``1 / accumulation`` would over-weigh the boxes of sparse images."""
+        from .losses import accumulation_weights
+
+        return accumulation_weights([targets for _, _, targets in batches], self.device)
 
     def __call__(self, model: nn.Module, batch: Any) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
         from .losses import total_loss
