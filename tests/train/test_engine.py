@@ -103,6 +103,18 @@ def test_accumulation_equals_the_big_batch_with_box_normalised_losses(tmp_path):
     assert not torch.allclose(mean, big, rtol=0, atol=1e-4)
 
 
+def test_images_per_second_and_eta_leave_out_the_evaluation(tmp_path):
+    # a 1-second evaluation after every second step: counted, it would put the next log line
+    # below 4 images/s; the toy steps take milliseconds
+    tr = make_trainer(tmp_path, toy_settings(epochs=1, eval_every_steps=2, eval_every_epochs=0),
+                      eval_fn=lambda m, s, e: time.sleep(1.0) or {"iou25": 1.0}, stream=io.StringIO())
+    tr.fit()
+    lines = (tmp_path / "metrics" / "train.tsv").read_text().splitlines()
+    col = lines[0].split("\t").index("images_per_s")
+    speeds = [float(r.split("\t")[col]) for r in lines[1:]]
+    assert len(speeds) == 6 and min(speeds) > 16.0, speeds
+
+
 def test_loader_workers_change_nothing_but_speed(tmp_path):
     # tiny loads in the training process (num_workers 0) and the paper's configs in workers: both
     # must train on the same batches (per-sample seeded augmentation), so the parameters are equal

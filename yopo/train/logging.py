@@ -121,7 +121,7 @@ class TrainLogger:
         self.budget_seconds = budget_seconds  # a time budget caps the ETA
         self.t0 = time.perf_counter()
         self.start_step = int(start_step)
-        self._window_t = self.t0
+        self._window_t = self._seconds()
         self._window_images = 0
         self._window_sums: dict[str, float] = {}
         self._window_n = 0
@@ -156,13 +156,18 @@ class TrainLogger:
                 self.info("dvclive is not installed; metrics go to metrics/*.tsv only")
 
     # ------------------------------------------------------------------ helpers
+    def _seconds(self) -> float:
+        """Training wall-clock seconds including time before a resume (evaluation excluded when
+        the trainer passes its clock, so that images/s and the ETA measure training alone)."""
+        if self.clock is not None:
+            return float(self.clock())
+        return self.elapsed_before + time.perf_counter() - self.t0
+
     @property
     def minutes(self) -> float:
         """Training wall-clock minutes including time before a resume (evaluation excluded
         when the trainer passes its clock)."""
-        if self.clock is not None:
-            return self.clock() / 60.0
-        return (self.elapsed_before + time.perf_counter() - self.t0) / 60.0
+        return self._seconds() / 60.0
 
     @property
     def cpu_minutes(self) -> float | None:
@@ -194,7 +199,7 @@ class TrainLogger:
             self._bar.update(1)
         if step % self.log_every and step != self.total_steps:
             return
-        now = time.perf_counter()
+        now = self._seconds()
         dt = max(now - self._window_t, 1e-9)
         ips = self._window_images / dt
         means = {k: v / self._window_n for k, v in self._window_sums.items()}
