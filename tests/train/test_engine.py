@@ -115,6 +115,14 @@ def test_images_per_second_and_eta_leave_out_the_evaluation(tmp_path):
     assert len(speeds) == 6 and min(speeds) > 16.0, speeds
 
 
+def test_an_undefined_metric_is_null_in_the_summary_and_training_goes_on(tmp_path):
+    tr = make_trainer(tmp_path, toy_settings(epochs=2), eval_fn=lambda m, s, e: {"iou25": float("nan"), "10cm": 5.0},
+                      stream=io.StringIO())
+    assert tr.fit().global_step == 12
+    summary = read_summary(tmp_path)
+    assert summary["eval"]["iou25"] is None and summary["eval"]["10cm"] == 5.0
+
+
 def test_loader_workers_change_nothing_but_speed(tmp_path):
     # tiny loads in the training process (num_workers 0) and the paper's configs in workers: both
     # must train on the same batches (per-sample seeded augmentation), so the parameters are equal

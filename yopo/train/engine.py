@@ -381,7 +381,10 @@ class Trainer:
             was_training = model.training
             model.eval()
             with _preserve_rng(), torch.no_grad():
-                metrics = dict(self.eval_fn(model, self.global_step, epoch))
+                # an undefined metric (NaN: no ground truth of a kind in the split) is None, which
+                # the JSON summaries can hold, instead of an error that would stop the training
+                metrics = {k: None if isinstance(v, float) and not math.isfinite(v) else v
+                           for k, v in self.eval_fn(model, self.global_step, epoch).items()}
             model.train(was_training)
             # the time budget and the logged minutes count training only
             self.eval_seconds += time.perf_counter() - t0

@@ -244,14 +244,14 @@ class TrainLogger:
         cpu = self.cpu_minutes
         if cpu is not None:
             row["cpu_minutes"] = round(cpu, 3)
-        row.update({k: v for k, v in metrics.items() if isinstance(v, (int, float)) and not isinstance(v, bool)})
+        row.update({k: v for k, v in metrics.items() if v is None or isinstance(v, (int, float)) and not isinstance(v, bool)})
         self.eval_table.append(row)
         self.eval_table.flush()
         self.last_eval = row
         self._write_summary(step, epoch)
         if self._live is not None:
             for k, v in row.items():
-                if k not in ("step", "epoch"):
+                if k not in ("step", "epoch") and v is not None:
                     self._live.log_metric(f"eval/{k}", v)
         shown = " ".join(f"{k}={v:.4g}" if isinstance(v, float) else f"{k}={v}" for k, v in row.items()
                          if k not in ("step", "epoch"))
@@ -261,7 +261,9 @@ class TrainLogger:
         train = {k: v for k, v in self.last_row.items() if k not in ("step", "epoch", "minutes")}
         summary = {"step": step, "epoch": epoch + 1, "minutes": round(self.minutes, 3),
                    "train": {k: v for k, v in train.items() if isinstance(v, (int, float)) and math.isfinite(v)},
-                   "eval": {k: _num(v) for k, v in self.last_eval.items() if k not in ("step", "epoch")}}
+                   # a metric without a defined value (NaN: no ground truth of a kind) is null, so a
+                   # degenerate held-out split cannot stop the training at a strict-JSON write
+                   "eval": {k: _finite_or_none(_num(v)) for k, v in self.last_eval.items() if k not in ("step", "epoch")}}
         write_json_atomic(self.run_dir / "metrics.json", summary)
 
     def close(self) -> None:
@@ -271,6 +273,11 @@ class TrainLogger:
         if self._live is not None:
             self._live.end()
             self._live = None
+
+
+def _finite_or_none(v: Any) -> Any:
+    """None for an undefined metric: NaN, or the empty cell it leaves in a table."""
+    return None if v == "" or isinstance(v, float) and not math.isfinite(v) else v
 
 
 def _num(v: Any) -> Any:
