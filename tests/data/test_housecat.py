@@ -70,6 +70,40 @@ def test_housecat_train_and_test(tmp_path):
     assert len(ix) == 2 and all(ix[0].symmetric)  # glass and can are symmetric
 
 
+def _add_unseen_instance(label_path, instance_id=7, class_id=5):
+    lab = pickle.loads(label_path.read_bytes())
+    for key, value in (("class_ids", class_id), ("instance_ids", instance_id), ("bboxes", np.zeros(4, np.int32)),
+                       ("rotations", np.eye(3)), ("translations", np.array([0.1, 0.0, 0.8])),
+                       ("gt_scales", np.array([0.1, 0.05, 0.2]))):
+        lab[key] = np.concatenate([lab[key], np.asarray(value)[None]])
+    label_path.write_bytes(pickle.dumps(lab))
+
+
+def test_housecat_test_split_keeps_every_labelled_object(tmp_path):
+    # the toolbox scores every instance of _label.pkl: one hidden from the mask is a ground truth
+    # the detector misses; the training split drops it (nothing to learn from)
+    K = np.array([[905.0, 0, 550], [0, 906, 425], [0, 0, 1]])
+    _scene(tmp_path, "scene01", K, n_frames=1, classes=(8, 3))
+    _scene(tmp_path, "test_scene1", K, n_frames=2, seed=2, classes=(8, 3))
+    for name in ("scene01", "test_scene1"):
+        _add_unseen_instance(tmp_path / name / "labels" / "000000_label.pkl")
+    train = prepare_housecat("train", tmp_path, tmp_path / "train", progress=False)
+    assert train["instances_kept"] == 2 and train["instances_dropped"] == {"not_in_mask": 1}
+    test = prepare_housecat("test", tmp_path, tmp_path / "test", progress=False)
+    assert test["instances_kept"] == 5 and test["instances_dropped"] == {}
+    assert test["notes"]["test_ground_truth_kept_not_in_mask"] == 1
+    r = load_index(tmp_path / "test")[0]
+    assert list(r.class_id) == [8, 3, 5] and np.allclose(r.t[2], [0.1, 0.0, 0.8])
+    assert np.array_equal(r.box_direct[2], np.clip(r.box_projected[2], 0, [W, H, W, H]))
+    # a test frame whose label lists no object stays in the split (its detections are false positives)
+    p = tmp_path / "test_scene1" / "labels" / "000001_label.pkl"
+    lab = pickle.loads(p.read_bytes())
+    p.write_bytes(pickle.dumps({k: v[:0] for k, v in lab.items()}))
+    test = prepare_housecat("test", tmp_path, tmp_path / "test2", progress=False)
+    assert test["images_kept"] == 2 and test["instances_kept"] == 3
+    assert len(load_index(tmp_path / "test2")[1].class_id) == 0
+
+
 def test_housecat_bad_input(tmp_path):
     K = np.array([[910.0, 0, 545], [0, 910, 430], [0, 0, 1]])
     _scene(tmp_path, "scene01", K, n_frames=1)

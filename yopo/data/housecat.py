@@ -12,10 +12,16 @@ Layout (Junggy/HouseCat6D toolbox; ``shared/reference/nocs_protocol.md`` §5)::
       intrinsics.txt                    3x3 K, **per scene**
       meta.txt                          inst_id cls_id class-name (model name)
 
-Labels are already metric [R | t] in the OpenCV frame, so no alignment is needed. Rules: an
-instance is kept if its id is in the instance mask and it has at least ``min_depth_pixels`` valid
-depth pixels (the NOCS rule; the 600x440 box rejection is a CAMERA rendering-error rule and is
-not applied to 1096x852 images); the direct box is recomputed from the mask; classes 1..10 in
+Labels are already metric [R | t] in the OpenCV frame, so no alignment is needed. Rules: a
+training instance is kept if its id is in the instance mask and it has at least
+``min_depth_pixels`` valid depth pixels (the NOCS rule; the 600x440 box rejection is a CAMERA
+rendering-error rule and is not applied to 1096x852 images), and the direct box is recomputed
+from the mask. The test split keeps **every** labelled instance and every frame, as the
+toolbox's evaluation does (its test loader hands all of ``_label.pkl`` to
+``compute_independent_mAP``; the visibility test there only decides which objects its baseline
+predicts): an object hidden from the mask is still a ground truth the detector misses, and
+dropping it would raise the IoU mAPs. Such an instance takes the projected box, clipped to the
+image, as its direct box, and is counted in the report's ``notes``. Classes 1..10 in
 HouseCat6D order; symmetric: bottle, can, glass; handle visibility is 1 (as in its evaluation).
 A rotation within 1e-2 of orthonormal is re-orthonormalised by SVD (counted in the report);
 a worse one, a NaN, an unknown class or a label/mask mismatch is a DataError naming the file.
@@ -103,7 +109,9 @@ def _orthonormal(R: np.ndarray, where: str, notes: Counter) -> np.ndarray:
 
 
 def process_housecat_frame(frame: str, root: Path, prep: dict[str, Any], intrinsics: dict[str, np.ndarray],
-                           metas: dict[str, dict[int, str]]) -> dict[str, Any]:
+                           metas: dict[str, dict[int, str]], keep_all: bool = False) -> dict[str, Any]:
+    """One frame's index entry; ``keep_all`` (the test split) keeps the instances that the
+    visibility rules would drop, and a frame without any instance."""
     counts: Counter = Counter()
     notes: Counter = Counter()
     scene, fid = frame.split("/")
@@ -140,23 +148,30 @@ def process_housecat_frame(frame: str, root: Path, prep: dict[str, Any], intrins
         where = f"{lp}: instance {ids[k]}"
         if not 1 <= cls[k] <= HOUSECAT.num_classes:
             raise DataError(f"{where}: unknown class id {cls[k]} (HouseCat6D has 1..{HOUSECAT.num_classes})")
-        if ids[k] not in present:
-            counts["not_in_mask"] += 1
-            continue
         inst_mask = mask == ids[k]
-        if int((inst_mask & (depth > 0)).sum()) < prep["min_depth_pixels"]:
-            counts["too_few_depth_pixels"] += 1
+        unseen = None
+        if ids[k] not in present:
+            unseen = "not_in_mask"
+        elif int((inst_mask & (depth > 0)).sum()) < prep["min_depth_pixels"]:
+            unseen = "too_few_depth_pixels"
+        if unseen is not None and not keep_all:
+            counts[unseen] += 1
             continue
         R = _orthonormal(Rs[k], where, notes)
         check_pose(R, ts[k], sizes[k], where)
-        box = np.array(_mask_box(inst_mask), dtype=np.float64)
+        box_projected = projected_box(R, ts[k], sizes[k], K) + 0.5
+        if unseen is None:
+            box = np.array(_mask_box(inst_mask), dtype=np.float64)
+        else:
+            notes[f"test_ground_truth_kept_{unseen}"] += 1
+            box = np.clip(box_projected, 0.0, [width, height, width, height])
         instances.append({
             "class_id": int(cls[k]), "instance_id": int(ids[k]),
             "model_id": metas[scene].get(int(ids[k]), HOUSECAT.class_name(int(cls[k]))),
             "R": R, "t": ts[k], "size": sizes[k], "symmetric": HOUSECAT.is_symmetric(int(cls[k])),
-            "handle_visible": True, "box_direct": box, "box_projected": projected_box(R, ts[k], sizes[k], K) + 0.5,
+            "handle_visible": True, "box_direct": box, "box_projected": box_projected,
         })
-    if not instances:
+    if not instances and not keep_all:
         return {"status": "no_valid_instance", "frame": frame, "counts": counts, "notes": notes}
     return {"status": "kept", "frame": frame, "width": width, "height": height, "K": K, "instances": instances,
             "counts": counts, "notes": notes, "paths": {k: str(v.relative_to(root)) for k, v in paths.items()}}
@@ -172,7 +187,8 @@ def prepare_housecat(split: str, root: str | os.PathLike, out: str | os.PathLike
     scenes = sorted({f.split("/")[0] for f in frames})
     intrinsics = {s: read_intrinsics(root / s / "intrinsics.txt") for s in scenes}
     metas = {s: read_housecat_meta(root / s / "meta.txt") for s in scenes}
-    fn = partial(process_housecat_frame, root=root, prep=prep, intrinsics=intrinsics, metas=metas)
+    fn = partial(process_housecat_frame, root=root, prep=prep, intrinsics=intrinsics, metas=metas,
+                 keep_all=split == "test")
     builder = IndexBuilder("housecat6d", split, "housecat", str(root), {"min_depth_pixels": prep["min_depth_pixels"]})
     desc = f"prepare housecat6d/{split}"
     if workers > 1:
