@@ -89,6 +89,19 @@ def test_training_forward_with_cdn_on_cpu_and_backward():
     assert all(r.requires_grad for r in out["references"][1:])
 
 
+def test_cdn_label_noise_draws_real_classes_with_a_larger_label_book(monkeypatch):
+    # DINO: dn_labelbook_size only sizes label_enc; the flipped labels come from the num_classes
+    import yopo.model.dino as dino_module
+
+    seen = []
+    monkeypatch.setattr(dino_module, "prepare_cdn", lambda *a, **kw: seen.append(a[5]) or prepare_cdn(*a, **kw))
+    images, masks, targets = _batch()
+    model = DINO(**{**SMALL, "dn_labelbook_size": 91}).train()
+    assert model.label_enc.num_embeddings == 92
+    model(images, masks, targets)
+    assert seen == [6]
+
+
 def test_cdn_queries_masks_and_noise():
     _, _, targets = _batch()
     label_enc = torch.nn.Embedding(7, 8)

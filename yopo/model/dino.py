@@ -221,7 +221,8 @@ class DINO(nn.Module):
         if self.training and targets is not None and self.dn_number > 0:
             dn_label, dn_bbox, attn_mask, dn_meta = prepare_cdn(
                 targets, self.dn_number, self.dn_label_noise_ratio, self.dn_box_noise_scale,
-                self.num_queries, self.dn_labelbook_size, self.label_enc,
+                # noised labels are real classes (as DINO); the label book only sizes label_enc
+                self.num_queries, self.num_classes, self.label_enc,
             )
         tr: TransformerOutput = self.transformer(srcs, lvl_masks, poss, dn_bbox, dn_label, attn_mask)
         hs = list(tr.hs)
