@@ -299,3 +299,17 @@ def test_cli_init_from_scratch_and_errors(tmp_path, capsys):
                  "--out", str(tmp_path / "x.pth")]) == 2
     assert "missing.pth" in capsys.readouterr().err
     assert main(["init", "--list"]) == 0 and "checkpoint0011_4scale.pth" in capsys.readouterr().out
+
+
+def test_cli_init_takes_every_category_set_the_workflow_names(tmp_path):
+    # the init rule passes workflow.suites.<s>.categories as --categories
+    from yopo.cli import main
+    from yopo.config import load_params
+
+    named = {s.get("categories", "nocs") for s in load_params()["workflow"]["suites"].values()}  # as suite_categories
+    assert named == {"nocs", "housecat"}
+    for categories in sorted(named):
+        out = tmp_path / f"tiny_{categories}_init.pth"
+        assert main(["init", "--from-scratch", "--variant", "tiny", "--categories", categories, "--out", str(out)]) == 0
+        logits = ck.load_state_dict_file(out)["transformer.decoder.class_embed.0.weight"]
+        assert logits.shape[0] == {"nocs": 6, "housecat": 10}[categories]

@@ -4,14 +4,12 @@ from __future__ import annotations
 
 import argparse
 
-from ..categories import HOUSECAT, NOCS
+from ..categories import CATEGORY_SETS
 from ..config import DEFAULT_PARAMS, load_params
 from ..io import YopoError
 
 HELP = ("Download a declared COCO-DINO checkpoint (--fetch), or write the YOPO init checkpoint "
         "(COCO-DINO -> K classes, Q queries, or --from-scratch) and its JSON report.")
-
-CATEGORY_SETS = {"nocs": NOCS, "housecat6d": HOUSECAT}
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -28,7 +26,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--variant", default=None, help="named variant of the params")
     parser.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE")
     parser.add_argument("--categories", choices=sorted(CATEGORY_SETS), default="nocs",
-                        help="category set giving K when model.num_classes is null")
+                        help="category set giving K when model.num_classes is null (the names of "
+                             "yopo.categories and of workflow.suites.<s>.categories)")
 
 
 def run(args: argparse.Namespace) -> int:
