@@ -19,6 +19,8 @@ data:
     broken_camera_val_mesh: dmsr   # dmsr: drop CAMERA-val images with bottle d3b53f56... | spd
     ransac_iterations: 128    # NOCS/SPD estimateSimilarityTransform (CAMERA-train Umeyama + RANSAC)
     ransac_inlier_fraction: 0.1   # inlier threshold as a fraction of the NOCS-map diameter
+    seed: 42                  # RANSAC's sampling (per frame); apart from the training seed, so that
+                              # a new training seed does not re-align CAMERA25 (hours)
   synthetic:
     seed: 0
     width: 640

@@ -105,3 +105,19 @@ def test_parallel_prepare_is_identical(tmp_path):
     a, b = load_index(tmp_path / "w1"), load_index(tmp_path / "w2")
     assert a.images == b.images
     assert all(np.array_equal(a.arrays[k], b.arrays[k]) for k in a.arrays)
+
+
+def test_the_ransac_seed_is_data_prepare_seed_not_the_training_seed(tmp_path):
+    # a new training seed must not re-align CAMERA25: preparation reads data.prepare.seed only
+    from yopo.data import prepare_dataset
+
+    make_split(tmp_path, "camera", "train", n_frames=2, seed=7)
+    reports = {}
+    for name, params in (("a", {"seed": 1, "data": {"prepare": {"seed": 5}}}),
+                         ("b", {"seed": 2, "data": {"prepare": {"seed": 5}}}),
+                         ("c", {"seed": 1, "data": {"prepare": {"seed": 6}}})):
+        reports[name] = prepare_dataset("camera25", "train", tmp_path, tmp_path / name, params, progress=False)
+    assert reports["a"]["settings"]["seed"] == reports["b"]["settings"]["seed"] == 5
+    assert reports["c"]["settings"]["seed"] == 6
+    a, b = load_index(tmp_path / "a"), load_index(tmp_path / "b")
+    assert all(np.array_equal(a.arrays[k], b.arrays[k]) for k in a.arrays)

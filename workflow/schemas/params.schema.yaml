@@ -50,6 +50,7 @@ properties:
           broken_camera_val_mesh: {enum: [dmsr, spd], default: dmsr}
           ransac_iterations: {$ref: "#/$defs/pos_int", default: 128}
           ransac_inlier_fraction: {type: number, exclusiveMinimum: 0, maximum: 1, default: 0.1}
+          seed: {$ref: "#/$defs/nonneg_int", default: 42}
       synthetic:
         type: object
         additionalProperties: false

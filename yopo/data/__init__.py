@@ -19,7 +19,7 @@ def prepare_dataset(dataset: str, split: str, root: str | os.PathLike, out: str 
                     workers: int = 1, progress: bool = True) -> dict[str, Any]:
     """Convert ``dataset``/``split`` under ``root`` into the index folder ``out``; returns the report."""
     prep = (params.get("data") or {}).get("prepare") or {}
-    seed = int(params.get("seed", 0))
+    seed = int(prep.get("seed", 42))  # data.prepare.seed: RANSAC's draws, not the training seed
     if dataset in NOCS_DATASETS:
         from .nocs import prepare_nocs
 
