@@ -18,7 +18,15 @@ stages:
     deps:
       - yopo/data
       - yopo/io.py
+      - yopo/geometry
+      - yopo/categories.py
+      - yopo/config.py
+      - yopo/cli.py
+      - yopo/commands/prepare.py
+      - yopo/commands/download.py
+      - workflow/schemas/params.schema.yaml
       - workflow/rules/data.smk
+      - yopo/commands/synth.py
     params:
       - data.synthetic
       - data.prepare
@@ -74,6 +82,13 @@ stages:
     deps:
       - yopo/data
       - yopo/io.py
+      - yopo/geometry
+      - yopo/categories.py
+      - yopo/config.py
+      - yopo/cli.py
+      - yopo/commands/prepare.py
+      - yopo/commands/download.py
+      - workflow/schemas/params.schema.yaml
       - workflow/rules/data.smk
       - workflow/sources.yaml
     params:
@@ -90,6 +105,13 @@ stages:
     deps:
       - yopo/data
       - yopo/io.py
+      - yopo/geometry
+      - yopo/categories.py
+      - yopo/config.py
+      - yopo/cli.py
+      - yopo/commands/prepare.py
+      - yopo/commands/download.py
+      - workflow/schemas/params.schema.yaml
       - workflow/rules/data.smk
       - workflow/sources.yaml
     params:
@@ -103,6 +125,13 @@ stages:
     cmd: snakemake results/init/r50_nocs_init.pth results/init/swinl_nocs_init.pth results/init/swinl_housecat_init.pth --profile workflow/profiles/local
     deps:
       - yopo/model
+      - yopo/io.py
+      - yopo/categories.py
+      - yopo/config.py
+      - yopo/cli.py
+      - yopo/commands/init.py
+      - workflow/schemas/params.schema.yaml
+      - workflow/rules/common.smk
       - workflow/rules/init.smk
     params:
       - seed
