@@ -91,6 +91,32 @@ def validate_params(params: dict, source: str = "params.yaml", schema: dict | No
     return params
 
 
+# Params that change how often a run logs, checkpoints and evaluates, where it runs (world size:
+# the global batch is checked separately), how it loads its images (workers, cache) or how its
+# data files are made (that reaches a run through its index), not what it computes: a run may
+# resume under other values, and the workflow does not re-train when they change.
+RESUME_FREE_PARAMS = (
+    "train.log_every_steps", "train.checkpoint_every_steps", "train.keep_checkpoint_steps", "train.optimizer_impl",
+    "train.eval_every_epochs", "train.eval_every_steps", "train.eval_max_images", "train.dvclive",
+    "data.loader.num_workers", "data.loader.cache_gb", "data.prepare", "data.synthetic", "distributed", "evaluation", "workflow", "paths",
+    "variants",
+)
+
+
+def without_keys(tree: Mapping[str, Any], dotted: Iterable[str]) -> dict:
+    """A copy of ``tree`` without the entries at the ``dotted`` key paths (``"train.dvclive"``
+    drops one key, ``"distributed"`` a whole section); paths that are absent are ignored."""
+    out = copy.deepcopy(dict(tree))
+    for path in dotted:
+        *parents, last = path.split(".")
+        node: Any = out
+        for key in parents:
+            node = node.get(key) if isinstance(node, dict) else None
+        if isinstance(node, dict):
+            node.pop(last, None)
+    return out
+
+
 def deep_merge(base: Mapping[str, Any], overrides: Mapping[str, Any]) -> dict:
     """A copy of ``base`` with ``overrides`` merged in recursively (mappings merge, other values replace)."""
     out = copy.deepcopy(dict(base))

@@ -9,6 +9,9 @@ Same rules, same commands as `make demo`; only params.yaml of the clone is edite
 from __future__ import annotations
 
 import json
+import subprocess
+import sys
+from pathlib import Path
 
 import pytest
 
@@ -53,6 +56,39 @@ def test_a_second_invocation_has_nothing_to_do(chain):
     clone, _ = chain
     r = snakemake(clone, *_targets(), "-n")
     assert r.returncode == 0 and "Nothing to be done" in r.stdout, r.stdout[-2000:]
+
+
+def test_the_interpreter_path_is_no_reason_to_rerun(chain):
+    # `.venv/bin/python` and `.venv/bin/python3` are one interpreter: Snakemake run by either
+    # (an activated venv's `python3 -m snakemake`) must not re-run every job on a changed path
+    clone, _ = chain
+    other = Path(sys.executable).with_name("python3.11" if Path(sys.executable).name != "python3.11" else "python3")
+    if not other.exists():
+        pytest.skip(f"no second name of the interpreter next to {sys.executable}")
+    r = subprocess.run([str(other), "-m", "snakemake", *_targets(), "-n"], cwd=clone, text=True,
+                       stdout=subprocess.PIPE, stderr=subprocess.STDOUT, timeout=300)
+    assert r.returncode == 0 and "Nothing to be done" in r.stdout, r.stdout[-2000:]
+
+
+def test_only_params_that_change_a_run_retrain_it(chain):
+    # logging / evaluation frequencies and the loader's workers and cache leave the model as it
+    # is (yopo.config.RESUME_FREE_PARAMS); a loss weight does not
+    clone, _ = chain
+    original = (clone / "params.yaml").read_text(encoding="utf-8")
+    try:
+        # in the variants the demo's runs read (they override the top-level sections)
+        edit_params(clone, {"variants": {
+            "synthetic_demo": {"overrides": {"train": {"log_every_steps": 7, "eval_max_images": 1}}},
+            "tiny": {"overrides": {"data": {"loader": {"cache_gb": 0.5}}}}}})
+        r = snakemake(clone, *_targets(), "-n")
+        assert r.returncode == 0 and "Nothing to be done" in r.stdout, r.stdout[-2000:]
+        edit_params(clone, {"loss": {"depth": 40.0}})
+        r = snakemake(clone, *_targets(), "-n")
+        jobs = job_counts(r.stdout)
+        assert r.returncode == 0 and jobs.get("train_joint") == 1 and jobs.get("train_rft") == 1, r.stdout[-2000:]
+        assert "data_prepare" not in jobs
+    finally:
+        (clone / "params.yaml").write_text(original, encoding="utf-8")
 
 
 @pytest.mark.slow

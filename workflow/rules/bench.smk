@@ -16,19 +16,21 @@ rule bench:
     benchmark:
         "benchmarks/bench/{backbone}.tsv"
     params:
-        py=PY,
         variant=lambda wc: run_variant("nocs", wc.backbone, "base"),
         images=WF["bench"]["images"],
         warmup=WF["bench"]["warmup"],
         width=WF["bench"]["input_size"][0],
         height=WF["bench"]["input_size"][1],
         batch_size=WF["bench"]["batch_size"],
+        # the timed network is built from the model section and its post-processing from
+        # evaluation: a change of either re-times it
+        config=lambda wc: bench_config(wc.backbone),
     threads: 4
     resources:
         gpu=one_gpu,
         mem_mb=mem_mb,
         runtime=30,
     shell:
-        "OMP_NUM_THREADS={threads} {params.py} -m yopo bench --params params.yaml --variant {params.variant}"
+        "OMP_NUM_THREADS={threads} $YOPO_PYTHON -m yopo bench --params params.yaml --variant {params.variant}"
         " --images {params.images} --warmup {params.warmup} --input-size {params.width} {params.height}"
         " --batch-size {params.batch_size} --label {wildcards.backbone} --out {output} 2>&1 | tee {log}"

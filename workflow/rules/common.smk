@@ -14,17 +14,26 @@
 # Only argument choosing lives here: the work is done by `python -m yopo <command>`.
 import difflib
 import functools
+import os
 import re
 import sys
 
 sys.path.insert(0, workflow.basedir)
 
 from yopo.categories import CATEGORY_SETS  # noqa: E402
-from yopo.config import apply_variant, variant_names  # noqa: E402
+from yopo.config import RESUME_FREE_PARAMS, apply_variant, variant_names, without_keys  # noqa: E402
 from yopo.evaluation.tables import TABLE_TARGETS  # noqa: E402
 
 # The interpreter running Snakemake runs the jobs too, so `python -m yopo` needs no activated venv.
+# It reaches the shell commands as $YOPO_PYTHON (the jobs inherit the environment), not as a
+# param: a param is a rerun trigger, and one interpreter has several paths (`.venv/bin/python`,
+# `python3`, a moved checkout), none of which changes what a job computes.
 PY = sys.executable
+os.environ["YOPO_PYTHON"] = PY
+
+
+envvars:
+    "YOPO_PYTHON",  # (set just above) passed on to the jobs of a cluster executor too
 WF = config["workflow"]
 SUITES = sorted(WF["suites"])
 DATASETS = sorted(WF["test_sets"])
@@ -47,8 +56,6 @@ def _dotted_diff(a, b, prefix=""):
 def _require_params_file_config():
     """The yopo commands read params.yaml itself, so Snakemake's config must be exactly that file:
     a --config / --configfile override would reach the rules' params but not the commands."""
-    import os
-
     import yaml
     from snakemake.utils import validate
 
@@ -170,8 +177,11 @@ def run_variant(suite, backbone, variant):
 
 
 # Params sections that change what a training run computes (read through `params:`, so a
-# change re-runs exactly the runs it affects; `data.prepare` reaches a run through its index).
-TRAIN_SECTIONS = ("seed", "model", "matcher", "loss", "train", "finetune", "data", "distributed")
+# change re-runs exactly the runs it affects), less the keys a run may also resume under
+# (yopo.config.RESUME_FREE_PARAMS: logging and evaluation frequencies, loader workers and cache,
+# `data.prepare` and `data.synthetic`, which reach a run through its index, and `distributed`,
+# whose process count reaches it through the launcher).
+TRAIN_SECTIONS = ("seed", "model", "matcher", "loss", "train", "finetune", "data")
 
 
 @functools.lru_cache(maxsize=None)
@@ -180,10 +190,9 @@ def _train_config_json(suite, backbone, variant, stage):
 
     name = run_variant(suite, backbone, variant)
     p = apply_variant(config, None if name == "base" else name)
-    keep = {k: p[k] for k in TRAIN_SECTIONS if k in p}
+    keep = without_keys({k: p[k] for k in TRAIN_SECTIONS if k in p}, RESUME_FREE_PARAMS)
     if stage == "joint":
         keep.pop("finetune", None)
-    keep["data"] = {k: v for k, v in p["data"].items() if k != "prepare"}
     return json.dumps(keep, sort_keys=True)
 
 
@@ -259,12 +268,13 @@ def processes(wildcards):
 
 
 def launcher(wildcards):
-    """torchrun (`python -m torch.distributed.run`) with one process per GPU (or per
-    `cpu_processes`), or plain `python` for a single process."""
+    """The interpreter's arguments: torchrun (`-m torch.distributed.run`) with one process per GPU
+    (or per `cpu_processes`), or plain `-m yopo` for a single process (the interpreter is
+    $YOPO_PYTHON, above)."""
     n = processes(wildcards)
     if n == 1 and gpus(wildcards) == 0:
-        return f"{PY} -m yopo"
-    return f"{PY} -m torch.distributed.run --standalone --nproc_per_node {n} -m yopo"
+        return "-m yopo"
+    return f"-m torch.distributed.run --standalone --nproc_per_node {n} -m yopo"
 
 
 def train_threads(wildcards):
@@ -391,6 +401,13 @@ def init_weights(wildcards):
 def init_args(wildcards, input):
     src = init_source(wildcards.backbone)
     return "--from-scratch" if src == "scratch" else f"--source {src} --weights {input.weights[0]}"
+
+
+def bench_config(backbone):
+    """The params sections `yopo bench` reads for ``backbone`` (its network and post-processing)."""
+    v = run_variant("nocs", backbone, "base")
+    p = apply_variant(config, None if v == "base" else v)
+    return _json.dumps({"model": p["model"], "evaluation": p["evaluation"]}, sort_keys=True)
 
 
 def init_model_config(wildcards):

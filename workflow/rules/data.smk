@@ -104,10 +104,8 @@ rule data_download:
         gpu=0,
         mem_mb=500,
     threads: 1
-    params:
-        py=PY,
     shell:
-        "{params.py} -m yopo download --sources {input.sources} --dataset {wildcards.group}"
+        "$YOPO_PYTHON -m yopo download --sources {input.sources} --dataset {wildcards.group}"
         " --archive {wildcards.archive} --out {output} > {log} 2>&1"
 
 
@@ -128,10 +126,8 @@ rule data_extract:
         gpu=0,
         mem_mb=1000,
     threads: 1
-    params:
-        py=PY,
     shell:
-        "{params.py} -m yopo download --sources {input.sources} --dataset {wildcards.group}"
+        "$YOPO_PYTHON -m yopo download --sources {input.sources} --dataset {wildcards.group}"
         " --archive {wildcards.archive} --extract {input.archive} --dest data/{wildcards.group}"
         " --marker {output} > {log} 2>&1"
 
@@ -153,13 +149,12 @@ rule data_prepare:
         mem_mb=lambda wc: 2000 if wc.index_name.startswith("synthetic") else 12000,
     threads: lambda wc: 1 if wc.index_name.startswith("synthetic") else 2
     params:
-        py=PY,
         args=lambda wc: PREPARE_ARGS[wc.index_name],
         # params.yaml is read by the command but is not an input (any edit would re-run every
         # conversion); a change of data.prepare (or data.synthetic below) re-runs through params.
         prepare=lambda wc: config["data"]["prepare"],
     shell:
-        "{params.py} -m yopo prepare {params.args} --out {output} --params params.yaml"
+        "$YOPO_PYTHON -m yopo prepare {params.args} --out {output} --params params.yaml"
         " --workers {threads} --no-progress > {log} 2>&1"
 
 
@@ -178,10 +173,9 @@ rule data_synthetic_generate:
         mem_mb=2000,
     threads: 1
     params:
-        py=PY,
         synthetic=lambda wc: config["data"]["synthetic"],
     shell:
-        "OMP_NUM_THREADS=1 {params.py} -m yopo synth --out {output} --flavour {wildcards.flavour}"
+        "OMP_NUM_THREADS=1 $YOPO_PYTHON -m yopo synth --out {output} --flavour {wildcards.flavour}"
         " --split {wildcards.split} --params params.yaml > {log} 2>&1"
 
 
@@ -201,10 +195,8 @@ rule data_synthetic_pack:
         gpu=0,
         mem_mb=1000,
     threads: 1
-    params:
-        py=PY,
     shell:
-        "{params.py} -m yopo download --pack {input} --flavour {wildcards.flavour}"
+        "$YOPO_PYTHON -m yopo download --pack {input} --flavour {wildcards.flavour}"
         " --out data/synthetic_remote/{wildcards.flavour} > {log} 2>&1"
 
 

@@ -20,7 +20,6 @@ rule predict:
     benchmark:
         "benchmarks/predict/{suite}_{backbone}_{variant}_{stage}_{dataset}.tsv"
     params:
-        py=PY,
         variant=lambda wc: run_variant(wc.suite, wc.backbone, wc.variant),
         top_n=config["evaluation"]["top_n"],
         score_threshold=config["evaluation"]["score_threshold"],
@@ -34,7 +33,7 @@ rule predict:
         mem_mb=mem_mb,
         runtime=120,
     shell:
-        "OMP_NUM_THREADS={threads} {params.py} -m yopo predict --index {input.index} --checkpoint {input.model}"
+        "OMP_NUM_THREADS={threads} $YOPO_PYTHON -m yopo predict --index {input.index} --checkpoint {input.model}"
         " --params params.yaml --variant {params.variant} --top-n {params.top_n}"
         " --score-threshold {params.score_threshold} --selection {params.selection} {params.nms}"
         " --batch-size {params.batch_size}"
@@ -53,7 +52,6 @@ rule evaluate_final:
     benchmark:
         "benchmarks/evaluate/{dataset}_{backbone}.tsv"
     params:
-        py=PY,
         protocol=lambda wc: protocol_of(wc.dataset),
     threads: 1
     resources:
@@ -61,7 +59,7 @@ rule evaluate_final:
         mem_mb=4000,
         runtime=60,
     shell:
-        "{params.py} -m yopo evaluate {input} --protocol {params.protocol} --out {output} 2>&1 | tee {log}"
+        "$YOPO_PYTHON -m yopo evaluate {input} --protocol {params.protocol} --out {output} 2>&1 | tee {log}"
 
 
 rule evaluate_stage:
@@ -76,7 +74,6 @@ rule evaluate_stage:
     benchmark:
         "benchmarks/evaluate/{dataset}_{backbone}_{stage}.tsv"
     params:
-        py=PY,
         protocol=lambda wc: protocol_of(wc.dataset),
     threads: 1
     resources:
@@ -84,7 +81,7 @@ rule evaluate_stage:
         mem_mb=4000,
         runtime=60,
     shell:
-        "{params.py} -m yopo evaluate {input} --protocol {params.protocol} --out {output} 2>&1 | tee {log}"
+        "$YOPO_PYTHON -m yopo evaluate {input} --protocol {params.protocol} --out {output} 2>&1 | tee {log}"
 
 
 rule evaluate_ablation:
@@ -99,7 +96,6 @@ rule evaluate_ablation:
     benchmark:
         "benchmarks/evaluate/ablation_{table}_{variant}.tsv"
     params:
-        py=PY,
         protocol=lambda wc: protocol_of(ablation_test_set(wc.variant)),
     threads: 1
     resources:
@@ -107,7 +103,7 @@ rule evaluate_ablation:
         mem_mb=4000,
         runtime=60,
     shell:
-        "{params.py} -m yopo evaluate {input} --protocol {params.protocol} --out {output} 2>&1 | tee {log}"
+        "$YOPO_PYTHON -m yopo evaluate {input} --protocol {params.protocol} --out {output} 2>&1 | tee {log}"
 
 
 # Any other results/*.json path: stop with the list of valid targets (see common.smk).

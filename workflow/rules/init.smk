@@ -29,7 +29,6 @@ rule fetch_coco_dino:
     benchmark:
         "benchmarks/init/fetch_{weightfile}.tsv"
     params:
-        py=PY,
         source=lambda wc: _WEIGHT_FILES[wc.weightfile],
     threads: 1
     resources:
@@ -37,7 +36,7 @@ rule fetch_coco_dino:
         mem_mb=1000,
         runtime=120,
     shell:
-        "{params.py} -m yopo init --fetch {params.source} --dest {output} 2>&1 | tee {log}"
+        "$YOPO_PYTHON -m yopo init --fetch {params.source} --dest {output} 2>&1 | tee {log}"
 
 
 rule init_from_coco:
@@ -53,7 +52,6 @@ rule init_from_coco:
     benchmark:
         "benchmarks/init/{backbone}_{categories}.tsv"
     params:
-        py=PY,
         variant=lambda wc: init_variant(wc.backbone),
         args=init_args,
         config=init_model_config,  # a change of the model section re-runs the init
@@ -63,5 +61,5 @@ rule init_from_coco:
         mem_mb=lambda wc: 16000 if init_source(wc.backbone) != "scratch" else 2000,
         runtime=30,
     shell:
-        "OMP_NUM_THREADS={threads} {params.py} -m yopo init --params params.yaml --variant {params.variant}"
+        "OMP_NUM_THREADS={threads} $YOPO_PYTHON -m yopo init --params params.yaml --variant {params.variant}"
         " --categories {wildcards.categories} {params.args} --out {output.ckpt} 2>&1 | tee {log}"

@@ -18,7 +18,6 @@ rule table:
     benchmark:
         "benchmarks/tables/{table}.tsv"
     params:
-        py=PY,
         root=workflow.basedir,
     shadow:
         "minimal"
@@ -28,7 +27,7 @@ rule table:
         mem_mb=1000,
         runtime=10,
     shell:
-        "PYTHONPATH={params.root} {params.py} -m yopo tables --metrics-dir results --out tables > {log} 2>&1"
+        "PYTHONPATH={params.root} $YOPO_PYTHON -m yopo tables --metrics-dir results --out tables > {log} 2>&1"
         " && cat {output.md}"
 
 

@@ -27,7 +27,6 @@ rule train_joint:
     benchmark:
         "benchmarks/train/{suite}_{backbone}_{variant}_joint.tsv"
     params:
-        py=PY,
         launcher=launcher,
         variant=lambda wc: run_variant(wc.suite, wc.backbone, wc.variant),
         run=lambda wc: run_dir(wc.suite, wc.backbone, wc.variant, "joint"),
@@ -39,7 +38,7 @@ rule train_joint:
         mem_mb=mem_mb,
         runtime=runtime_min,
     shell:
-        "OMP_NUM_THREADS={params.omp} {params.launcher} train --params params.yaml --variant {params.variant}"
+        "OMP_NUM_THREADS={params.omp} $YOPO_PYTHON {params.launcher} train --params params.yaml --variant {params.variant}"
         " --train-index {input.train} --val-index {input.val} --init {input.init}"
         " --out {params.run} --resume --restart-if-changed 2>&1 | tee -a {log}"
 
@@ -58,7 +57,6 @@ rule train_rft:
     benchmark:
         "benchmarks/train/{suite}_{backbone}_{variant}_rft.tsv"
     params:
-        py=PY,
         launcher=launcher,
         variant=lambda wc: run_variant(wc.suite, wc.backbone, wc.variant),
         run=lambda wc: run_dir(wc.suite, wc.backbone, wc.variant, "rft"),
@@ -70,6 +68,6 @@ rule train_rft:
         mem_mb=mem_mb,
         runtime=runtime_min,
     shell:
-        "OMP_NUM_THREADS={params.omp} {params.launcher} train --params params.yaml --variant {params.variant}"
+        "OMP_NUM_THREADS={params.omp} $YOPO_PYTHON {params.launcher} train --params params.yaml --variant {params.variant}"
         " --train-index {input.train} --val-index {input.val} --init {input.init} --finetune"
         " --out {params.run} --resume --restart-if-changed 2>&1 | tee -a {log}"

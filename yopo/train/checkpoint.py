@@ -23,6 +23,7 @@ from typing import Any, Mapping
 import numpy as np
 import torch
 
+from ..config import RESUME_FREE_PARAMS
 from ..io import DataError, YopoError, atomic_write, safe_torch_load
 
 CHECKPOINT_FORMAT = "yopo-train-checkpoint"
@@ -119,18 +120,6 @@ def model_state_from_file(path: str | Path) -> dict[str, torch.Tensor]:
         if obj and all(isinstance(v, torch.Tensor) for v in obj.values()):
             return obj
     raise DataError(f"{path}: no model state dict found (expected a 'model' entry or a bare state dict)")
-
-
-# Params that may differ between a run and its resumption: they change how often a run logs,
-# checkpoints and evaluates, where it runs (world size: the global batch is checked separately),
-# how it loads its images (workers, cache) or how its data files are made (that reaches a run
-# through its index), not what it computes.
-RESUME_FREE_PARAMS = (
-    "train.log_every_steps", "train.checkpoint_every_steps", "train.keep_checkpoint_steps", "train.optimizer_impl",
-    "train.eval_every_epochs", "train.eval_every_steps", "train.eval_max_images", "train.dvclive",
-    "data.loader.num_workers", "data.loader.cache_gb", "data.prepare", "data.synthetic", "distributed", "evaluation", "workflow", "paths",
-    "variants",
-)
 
 
 def _flatten(tree: Any, prefix: str = "") -> dict[str, Any]:
