@@ -112,7 +112,11 @@ def last_checkpoint(run_dir: str | Path) -> Path | None:
 def model_state_from_file(path: str | Path) -> dict[str, torch.Tensor]:
     """The model weights of a file that is a training checkpoint, a final ``model.pt``,
     an official DINO checkpoint (``{'model': ...}``) or a bare state dict."""
-    obj = safe_torch_load(path)
+    return model_state_of(safe_torch_load(path), path)
+
+
+def model_state_of(obj: Any, path: str | Path) -> dict[str, torch.Tensor]:
+    """:func:`model_state_from_file` of an object already loaded from ``path``."""
     if isinstance(obj, dict):
         for key in ("model", "state_dict"):
             if key in obj and isinstance(obj[key], dict):

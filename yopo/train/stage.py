@@ -17,7 +17,7 @@ from typing import Any, Mapping, Sequence
 import torch
 from torch import nn
 
-from ..io import ConfigError, copy_file_atomic
+from ..io import ConfigError, copy_file_atomic, safe_torch_load
 from . import checkpoint as ckpt_mod
 from .checkpoint import CheckpointError
 from .distributed import DistInfo, barrier
@@ -26,7 +26,7 @@ from .held_out import held_out_evaluator
 from .settings import settings_from_params
 from .step import YopoStep
 
-__all__ = ["pick_device", "load_init_weights", "run_training"]
+__all__ = ["pick_device", "load_init_weights", "init_fit", "run_training"]
 
 
 def pick_device(requested: str | None, dist_info: DistInfo) -> torch.device:
@@ -40,14 +40,24 @@ def pick_device(requested: str | None, dist_info: DistInfo) -> torch.device:
     return torch.device(requested)
 
 
-def load_init_weights(model: nn.Module, path: str | Path) -> None:
-    """Load an init file (``yopo init`` output, a joint ``model.pt``, a training checkpoint) strictly;
-    a mismatch raises :class:`CheckpointError` listing the first missing / unexpected / reshaped keys."""
-    sd = ckpt_mod.model_state_from_file(path)
-    own = model.state_dict()
-    missing = [k for k in own if k not in sd]
-    unexpected = [k for k in sd if k not in own]
-    reshaped = [f"{k} {tuple(sd[k].shape)} vs {tuple(v.shape)}" for k, v in own.items() if k in sd and sd[k].shape != v.shape]
+# YOPO's own heads: no COCO-DINO checkpoint holds them, so a `yopo init` file carries them at
+# a random initialisation. An ablation of their inputs or outputs (box conditioning, class-wise
+# rotation and size) changes their shapes, not what the init file holds for the detector.
+POSE_HEAD_MODULES = ("pose_head", "interm_pose_head")
+
+
+def load_init_weights(model: nn.Module, path: str | Path) -> list[str]:
+    """Load an init file (``yopo init`` output, a joint ``model.pt``, a training checkpoint) strictly,
+    except that the pose-head tensors of a ``yopo init`` file that do not fit (or that it lacks)
+    keep the model's own seeded initialisation: one init file per backbone serves every ablation
+    of the pose head. Returns those keys. Any other mismatch raises :class:`CheckpointError`
+    listing the first missing / unexpected / reshaped keys."""
+    obj = safe_torch_load(path)
+    sd = ckpt_mod.model_state_of(obj, path)
+    meta = obj.get("meta") if isinstance(obj, dict) else None
+    is_init_file = isinstance(meta, dict) and "source" in meta
+    kept, missing, unexpected, reshaped = init_fit({k: tuple(v.shape) for k, v in model.state_dict().items()},
+                                                   {k: tuple(v.shape) for k, v in sd.items()}, is_init_file)
     if missing or unexpected or reshaped:
         def head(xs: list[str]) -> str:
             return ", ".join(xs[:5]) + (f" (+{len(xs) - 5} more)" if len(xs) > 5 else "")
@@ -55,7 +65,25 @@ def load_init_weights(model: nn.Module, path: str | Path) -> None:
             f"{path}: does not fit the model built from params (missing {len(missing)}: {head(missing)}; "
             f"unexpected {len(unexpected)}: {head(unexpected)}; shape mismatch {len(reshaped)}: {head(reshaped)}). "
             "Build the init file with `python -m yopo init` for the same variant")
-    model.load_state_dict(sd)
+    own = model.state_dict()
+    model.load_state_dict({k: v for k, v in sd.items() if k in own and k not in kept}, strict=False)
+    return kept
+
+
+def init_fit(own: Mapping[str, tuple[int, ...]], init: Mapping[str, tuple[int, ...]],
+             is_init_file: bool) -> tuple[list[str], list[str], list[str], list[str]]:
+    """How a model's tensors (``own``: key -> shape) meet an init file's (``init``), as lists of
+    keys: (kept at the model's own initialisation, missing, unexpected, reshaped as
+    ``"key (init shape) vs (own shape)"``). Only a ``yopo init`` file's pose-head tensors
+    (:data:`POSE_HEAD_MODULES`) may be kept; the other three lists must be empty for a load."""
+    def own_init_allowed(key: str) -> bool:
+        return is_init_file and key.split(".", 1)[0] in POSE_HEAD_MODULES
+
+    kept = [k for k, shape in own.items() if own_init_allowed(k) and init.get(k) != shape]
+    missing = [k for k in own if k not in init and k not in kept]
+    unexpected = [k for k in init if k not in own and not own_init_allowed(k)]
+    reshaped = [f"{k} {init[k]} vs {shape}" for k, shape in own.items() if k in init and init[k] != shape and k not in kept]
+    return kept, missing, unexpected, reshaped
 
 
 def run_training(params: Mapping[str, Any], train_index: Sequence[str], out: str | Path,
@@ -137,7 +165,11 @@ def run_training(params: Mapping[str, Any], train_index: Sequence[str], out: str
     seed_everything(settings.seed)  # identical initial weights on every rank
     model = build_model(params, cats.num_classes).to(dev)
     if init is not None and last is None and branch_ck is None:
-        load_init_weights(model, init)
+        kept = load_init_weights(model, init)
+        if kept and dist_info.is_main:
+            print(f"{init}: {len(kept)} pose-head tensors of other shapes in this variant keep their own "
+                  f"initialisation ({', '.join(kept[:4])}{', ...' if len(kept) > 4 else ''})",
+                  file=log_stream, flush=True)
     criterion = build_criterion(params, cats.num_classes).to(dev)
     eval_fn = held_out_evaluator(params, val_index, dev, settings.batch_size_per_gpu) if val_index else None
     extra = {"variant": params.get("_variant", "base"), "finetune": bool(finetune),
