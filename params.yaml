@@ -556,27 +556,6 @@ variants:
       matcher: {use_3d_costs: true}
       loss: {rot: 5.0, depth: 50.0, scale: 50.0}
       data: {loader: {box_source: projected}}
-  t7_real275_swinl_rft:
-    description: "Table 7 REAL275 row: YOPO Swin-L fine-tuned on REAL275 (= t3_swinl_final_rft; the table reads results/real275_swinl.json)"
-    row: "REAL275 | RGB | YOPO (Ours)"
-    stage: rft
-    same_as: t3_swinl_final_rft
-    overrides:
-      model: {backbone: swinl, pose_head: {box_conditioning: [center, z], class_wise: true}}
-      train: {augment: {enabled: true}}
-      matcher: {use_3d_costs: true}
-      loss: {rot: 5.0, depth: 50.0, scale: 50.0}
-      data: {loader: {box_source: direct}}
-  t7_housecat6d_swinl:
-    description: "Table 7 HouseCat6D row: final configuration, Swin-L (backbone assumed: the paper does not say), lr 2e-4, evaluated on HouseCat6D (housecat protocol; the table reads results/housecat6d_swinl.json)"
-    row: "HouseCat6D | RGB | YOPO (Ours)"
-    test_set: housecat6d
-    overrides:
-      model: {backbone: swinl, pose_head: {box_conditioning: [center, z], class_wise: true}}
-      train: {augment: {enabled: true}, lr: 2.0e-4}
-      matcher: {use_3d_costs: true}
-      loss: {rot: 5.0, depth: 50.0, scale: 50.0}
-      data: {loader: {box_source: direct}}
   coco_dino:
     description: "Plain COCO DINO-4scale (no pose head, 91 classes, 900 queries): the detector the paper initialises from"
     overrides:

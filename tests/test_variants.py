@@ -1,4 +1,5 @@
-"""Every ablation row of the paper's Tables 3-7 is a params.yaml variant (issue 6 item 5)."""
+"""Every ablation row of the paper's Tables 3-6 is a params.yaml variant (issue 6 item 5); Table 7's
+YOPO rows are the main runs."""
 
 from __future__ import annotations
 
@@ -18,13 +19,13 @@ def base():
 
 
 def _ablation_names(base):
-    return sorted(n for n in base["variants"] if n[:3] in {"t3_", "t4_", "t5_", "t6_", "t7_"})
+    return sorted(n for n in base["variants"] if n[:3] in {"t3_", "t4_", "t5_", "t6_"})
 
 
 def test_variants_cover_the_paper_tables(base):
     names = _ablation_names(base)
-    counts = {k: sum(n.startswith(k + "_") for n in names) for k in ("t3", "t4", "t5", "t6", "t7")}
-    assert counts == {"t3": 10, "t4": 5, "t5": 8, "t6": 4, "t7": 2}
+    counts = {k: sum(n.startswith(k + "_") for n in names) for k in ("t3", "t4", "t5", "t6")}
+    assert counts == {"t3": 10, "t4": 5, "t5": 8, "t6": 4}
     for n in names:
         v = base["variants"][n]
         assert v.get("description") and v.get("row"), n

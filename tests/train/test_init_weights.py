@@ -13,7 +13,7 @@ from yopo.model.checkpoints import make_init
 from yopo.train.checkpoint import CheckpointError
 from yopo.train.stage import POSE_HEAD_MODULES, init_fit, load_init_weights
 
-ABLATION_TABLES = ("t3_", "t4_", "t5_", "t6_", "t7_")
+ABLATION_TABLES = ("t3_", "t4_", "t5_", "t6_")
 
 
 def _tiny(*overrides):
