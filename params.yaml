@@ -4,7 +4,8 @@
 
 seed: 42
 
-paths:
+paths:                  # data and results are fixed for the workflow (its rules and dvc.yaml name them;
+                        # it refuses other values): link them to another disk instead
   data: data            # downloaded archives (data/raw/) and extracted datasets
   resources: resources  # downloaded weights (COCO-DINO checkpoints)
   results: results      # everything the pipeline computes

@@ -95,6 +95,14 @@ def test_config_overrides_are_refused_with_the_key(clone):
     assert r.returncode != 0 and "differs from params.yaml in seed" in r.stdout, r.stdout[-2000:]
 
 
+def test_a_moved_results_tree_is_refused_with_the_key(tmp_path):
+    # the rules and dvc.yaml name results/ literally: another paths.results would split the files
+    clone = fresh_clone(tmp_path)
+    edit_params(clone, {"paths": {"results": "elsewhere"}})
+    r = snakemake(clone, "results/synthetic_tiny.json", "-n")
+    assert r.returncode != 0 and "paths.results: 'elsewhere'" in r.stdout, r.stdout[-2000:]
+
+
 def test_cpu_processes_launch_torchrun_on_cpu(tmp_path):
     clone = fresh_clone(tmp_path)
     def train_command(out: str) -> tuple[int, str]:

@@ -74,6 +74,20 @@ def _require_params_file_config():
 
 _require_params_file_config()
 
+
+def _require_fixed_layout():
+    """The rules and dvc.yaml name data/ and results/ literally (DVC cannot template its outs from
+    params), so those two `paths` keys only steer the yopo commands: another value would split the
+    files between two trees. Refuse it instead of ignoring it."""
+    for key, fixed in (("data", "data"), ("results", "results")):
+        if config["paths"][key] != fixed:
+            raise WorkflowError(
+                f"params.yaml: paths.{key}: {config['paths'][key]!r}: the workflow's layout is fixed to "
+                f"{fixed}/ (Snakefile rules and dvc.yaml); link {fixed}/ to another disk instead")
+
+
+_require_fixed_layout()
+
 # Which result file fills which row of which paper table: yopo.evaluation.tables (the one mapping).
 TABLE_FILES = {name: [f"results/{rel}" for _, rel in rows] for name, rows in TABLE_TARGETS.items()}
 TABLES = sorted(TABLE_FILES)
