@@ -87,6 +87,12 @@ def test_overrides_and_variant_merge():
     assert params["_variant"] == "tiny"
 
 
+def test_an_override_of_a_variants_definition_is_refused():
+    # overrides apply after the variant: an edit of its definition would be silently ignored
+    with pytest.raises(ConfigError, match=r"override 'variants.tiny.overrides.train.lr'.*apply after the variant"):
+        load_params(variant="tiny", overrides=["variants.tiny.overrides.train.lr=1e-3"])
+
+
 def test_tiny_batch4_keeps_tinys_schedule_in_images():
     # batch 4 is tiny at twice the batch: the warm-ups count the same images and Adam's square-root
     # rule scales the lr, so an edit of tiny's schedule that is not carried over fails here

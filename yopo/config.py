@@ -215,6 +215,11 @@ def load_params(
         items = overrides.items() if isinstance(overrides, Mapping) else map(parse_override, overrides)
         params = copy.deepcopy(params)
         for key, value in items:
+            if key == "variants" or key.startswith("variants."):
+                # the variant is already applied: an edit of its definition would be ignored
+                raise ConfigError(f"{source}: override {key!r}: overrides apply after the variant, so they cannot "
+                                  "edit a variant's definition; override the key itself (e.g. train.lr=...) "
+                                  "or edit params.yaml")
             _set_dotted(params, key, value, source)
     params = validate_params(params, f"{source}" + (f" (variant {variant})" if variant else ""), schema)
     params["_variant"] = variant or "base"
