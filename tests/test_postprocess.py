@@ -7,7 +7,7 @@ import pytest
 import torch
 
 from yopo.geometry.rotations import random_rotation
-from yopo.postprocess import PostprocessOptions, postprocess, to_prediction_records
+from yopo.postprocess import MIN_SIZE_M, PostprocessOptions, postprocess, to_prediction_records
 
 
 def _outputs(s=3):
@@ -105,3 +105,18 @@ def test_records_validate_in_evaluation_format():
     io.validate_record(rec)
     with pytest.raises(ValueError):
         to_prediction_records(det, [dict(tgt, image_id=None) | {}][:0])
+
+
+def test_a_non_positive_predicted_size_is_clamped_to_a_valid_box():
+    # an untrained class slice of a low-scored pair can regress a negative extent; the evaluator
+    # rejects those as invalid input, which would stop a whole prediction or held-out evaluation
+    io = pytest.importorskip("yopo.evaluation.io")
+    out = _outputs()
+    out["pred_size"][0, :, :, 1] = -0.1
+    det, = postprocess(out, [[480, 640]], top_n=12)
+    assert (det["size"][:, 1] == MIN_SIZE_M).all() and (det["size"][:, [0, 2]] >= 1).all()  # the others as they were
+    tgt = {"image_id": "x", "labels": torch.tensor([1]), "R": torch.eye(3)[None], "t": torch.tensor([[0.0, 0.0, 1.0]]),
+           "size": torch.tensor([[0.1, 0.2, 0.1]]), "handle_visible": torch.tensor([True]),
+           "boxes": torch.tensor([[0.5, 0.5, 0.1, 0.1]]), "size_hw": torch.tensor([480, 640])}
+    rec, = to_prediction_records([det], [tgt])
+    io.validate_record(rec)

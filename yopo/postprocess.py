@@ -22,7 +22,10 @@ params.yaml set N and the threshold (DINO keeps 300 of 900 x 91; our default is 
 For each detection: the class id (**1-based**, the datasets' ids), its score, the 2D box in
 pixels (xyxy, scaled by the unpadded input size or by ``box_sizes``), R (3, 3), t (3,) metres
 from Eq. (back-projection), and the metric size (3,) — R and size from the slice of the
-detection's class when the heads are class-wise.
+detection's class when the heads are class-wise. The size head regresses in linear space
+without a bound, and a low-scored pair can read a slice that its class never trained, so each
+extent is clamped to at least :data:`MIN_SIZE_M`: a metric box must have a volume, and the
+evaluator rejects a non-positive extent as invalid input.
 """
 
 from __future__ import annotations
@@ -36,7 +39,9 @@ from torch import Tensor
 
 from .geometry.boxes import box_cxcywh_to_xyxy, nms
 
-__all__ = ["postprocess", "to_prediction_records", "PostprocessOptions", "SELECT_MODES"]
+__all__ = ["postprocess", "to_prediction_records", "PostprocessOptions", "SELECT_MODES", "MIN_SIZE_M"]
+
+MIN_SIZE_M = 1e-3  # the smallest predicted extent (1 mm): far below any object of the datasets
 
 SELECT_MODES = ("pairs", "argmax")
 
@@ -157,7 +162,7 @@ def postprocess(
             sl = c if s > 1 else torch.zeros_like(c)
             ar = torch.arange(len(q), device=rot.device)
             res["R"] = rot[ar, sl].cpu().numpy().astype(np.float64)
-            res["size"] = size[ar, sl].cpu().numpy().astype(np.float64)
+            res["size"] = np.maximum(size[ar, sl].cpu().numpy().astype(np.float64), MIN_SIZE_M)
             res["t"] = outputs["pred_trans"][b, q].float().cpu().numpy().astype(np.float64)
         results.append(res)
     return results

@@ -166,7 +166,7 @@ class Predictor:
         """
         from .config import load_params
         from .model import build_model
-        from .train.checkpoint import model_state_from_file
+        from .train.checkpoint import inference_state_of
 
         checkpoint = Path(checkpoint)
         if not checkpoint.is_file():
@@ -182,7 +182,7 @@ class Predictor:
             params = recorded
         else:
             params = load_params(params_path, variant)
-        state = model_state_from_file(checkpoint)
+        state = inference_state_of(obj, checkpoint)  # a training checkpoint's EMA weights, as model.pt's
         n = _num_classes_from_state(state)
         cat_name = categories or (extra.get("category_set") if isinstance(extra, dict) else None)
         if cat_name is None:

@@ -117,6 +117,17 @@ def test_weights_that_do_not_fit_the_recorded_params_are_refused(checkpoint, tmp
         Predictor.from_checkpoint(bad, device="cpu")
 
 
+def test_a_training_checkpoint_predicts_with_its_ema_weights(checkpoint, tmp_path):
+    # as model.pt and the held-out evaluation do (Trainer.eval_model) when the run keeps an EMA
+    obj = torch.load(checkpoint, weights_only=False)
+    ema = obj["model"]
+    raw = {k: v + 1.0 if v.is_floating_point() else v for k, v in ema.items()}
+    last = tmp_path / "last.pt"
+    torch.save({"model": raw, "ema": {"decay": 0.999, "updates": 5, "module": ema}, "extra": obj["extra"]}, last)
+    pred = Predictor.from_checkpoint(last, device="cpu")
+    assert all(torch.equal(v, ema[k]) for k, v in pred.model.state_dict().items())
+
+
 def test_cli_images_mode_writes_json_and_pngs(checkpoint, tmp_path, capsys):
     for i in range(3):
         cv2.imwrite(str(tmp_path / f"img{i}.png"), cv2.cvtColor(_image(10 + i), cv2.COLOR_RGB2BGR))

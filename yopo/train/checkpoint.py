@@ -115,6 +115,16 @@ def model_state_from_file(path: str | Path) -> dict[str, torch.Tensor]:
     return model_state_of(safe_torch_load(path), path)
 
 
+def inference_state_of(obj: Any, path: str | Path) -> dict[str, torch.Tensor]:
+    """The weights to predict with from an object loaded from ``path``: a training checkpoint's
+    EMA weights when its run kept an EMA (the weights ``model.pt`` and the held-out evaluation
+    use), else :func:`model_state_of`."""
+    ema = obj.get("ema") if isinstance(obj, dict) else None
+    if isinstance(ema, dict) and isinstance(ema.get("module"), dict):
+        return ema["module"]
+    return model_state_of(obj, path)
+
+
 def model_state_of(obj: Any, path: str | Path) -> dict[str, torch.Tensor]:
     """:func:`model_state_from_file` of an object already loaded from ``path``."""
     if isinstance(obj, dict):
