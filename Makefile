@@ -5,6 +5,13 @@ VENV   := .venv
 PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.installed
 JOBS   ?= 2
+# PyPI's Linux torch wheel is the CUDA build (it pulls the multi-GB nvidia-* packages); the CPU
+# build is torch==2.13.0+cpu on PyTorch's CPU index. macOS wheels on PyPI are CPU-only already.
+ifeq ($(shell uname -s),Darwin)
+TORCH_CPU ?= "torch==2.13.0"
+else
+TORCH_CPU ?= "torch==2.13.0+cpu" --extra-index-url https://download.pytorch.org/whl/cpu
+endif
 
 .PHONY: demo test test-all lint bench clean-results install
 
@@ -14,7 +21,7 @@ $(STAMP): pyproject.toml
 	@test -x $(PY) || $(PYTHON) -m venv $(VENV)
 	@# No CUDA here: take the CPU wheel first so no multi-GB CUDA build is pulled in.
 	@if ! command -v nvidia-smi >/dev/null 2>&1 && ! $(PY) -c "import torch" >/dev/null 2>&1; then \
-		$(PY) -m pip install -q "torch==2.13.0"; fi
+		$(PY) -m pip install -q $(TORCH_CPU); fi
 	$(PY) -m pip install -q -e ".[dev]"
 	@touch $(STAMP)
 
