@@ -34,6 +34,12 @@ class _Handler(http.server.BaseHTTPRequestHandler):
         rng = self.headers.get("Range")
         if rng and not st.get("ignore_range"):
             start = int(rng.split("=")[1].split("-")[0])
+            if start >= len(data):  # RFC 9110: nothing left at that offset
+                self.send_response(416)
+                self.send_header("Content-Range", f"bytes */{len(data)}")
+                self.send_header("Content-Length", "0")
+                self.end_headers()
+                return
             self.send_response(206)
             self.send_header("Content-Range", f"bytes {start}-{len(data) - 1}/{len(data)}")
         else:
@@ -80,6 +86,21 @@ def test_resume_after_truncation(server, tmp_path):
     assert sha256_file(out) == SHA
     assert st["requests"][0] is None and all(r and r.startswith("bytes=") for r in st["requests"][1:])
     assert len(st["requests"]) == 3
+
+
+def test_a_complete_part_is_kept_on_416_and_a_longer_one_restarts(server, tmp_path):
+    # a download killed after its last byte but before the rename: the server answers the Range
+    # request with 416 "bytes */TOTAL"; the part is complete, so nothing is fetched again
+    url, st = server
+    (tmp_path / "a.zip.part").write_bytes(PAYLOAD)
+    out = fetch(url, tmp_path / "a.zip", SHA, progress=False, log=lambda m: None, backoff=0)
+    assert out.read_bytes() == PAYLOAD and st["requests"] == [f"bytes={len(PAYLOAD)}-"]
+    # a part longer than the remote file is not a prefix of it: fetched again from the start
+    st["requests"].clear()
+    out.unlink()
+    (tmp_path / "a.zip.part").write_bytes(PAYLOAD + b"junk")
+    out = fetch(url, tmp_path / "a.zip", SHA, progress=False, log=lambda m: None, backoff=0)
+    assert out.read_bytes() == PAYLOAD and st["requests"] == [f"bytes={len(PAYLOAD) + 4}-", None]
 
 
 def test_resume_when_server_ignores_range(server, tmp_path):

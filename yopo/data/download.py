@@ -3,7 +3,8 @@
 ``fetch(url, dest, sha256)``:
 
 * http(s):// with ``Range: bytes=N-`` resume of ``dest.part`` (a 200 reply to a Range request
-  restarts from zero; 416 means the part is unusable and is discarded); file:// URLs are read
+  restarts from zero; a 416 reply means the part is already complete when its size is the
+  remote total, else that it is unusable and is discarded); file:// URLs are read
   with the same resume logic (seek), so the whole chain can be exercised offline;
 * a transfer that ends early (connection dropped, fewer bytes than ``Content-Length``) is
   resumed up to ``retries`` times;
@@ -24,6 +25,7 @@ from __future__ import annotations
 
 import hashlib
 import http.client
+import io
 import os
 import shutil
 import sys
@@ -55,6 +57,12 @@ class _Response:
         self.stream, self.offset, self.total, self.close = stream, offset, total, close
 
 
+def _unsatisfied_range_total(content_range: str) -> int | None:
+    """TOTAL of a 416 reply's ``Content-Range: bytes */TOTAL`` (None if absent or malformed)."""
+    head, _, total = content_range.strip().partition("/")
+    return int(total) if head.strip() == "bytes *" and total.isdigit() else None
+
+
 def _open(url: str, offset: int, timeout: float) -> _Response:
     """Open ``url`` at byte ``offset`` (0 if the server ignores the Range request)."""
     parsed = urllib.parse.urlparse(url)
@@ -77,7 +85,12 @@ def _open(url: str, offset: int, timeout: float) -> _Response:
         resp = urllib.request.urlopen(req, timeout=timeout)
     except urllib.error.HTTPError as exc:
         if exc.code == 416 and offset > 0:
-            return _open(url, 0, timeout)  # our partial file is not a prefix of the remote: restart
+            # "bytes */TOTAL": a part of exactly TOTAL bytes is complete (the checksum decides);
+            # otherwise it is not a prefix of the remote file: restart
+            total = _unsatisfied_range_total(exc.headers.get("Content-Range", "") if exc.headers else "")
+            if total == offset:
+                return _Response(io.BytesIO(b""), offset, total, lambda: None)
+            return _open(url, 0, timeout)
         raise DataError(f"{url}: HTTP {exc.code} {exc.reason}") from None
     except (urllib.error.URLError, OSError) as exc:
         raise ConnectionError(f"{url}: {exc}") from None
