@@ -21,7 +21,8 @@ $(STAMP): pyproject.toml
 	@test -x $(PY) || $(PYTHON) -m venv $(VENV)
 	@# No CUDA here: take the CPU wheel first so no multi-GB CUDA build is pulled in.
 	@if ! command -v nvidia-smi >/dev/null 2>&1 && ! $(PY) -c "import torch" >/dev/null 2>&1; then \
-		$(PY) -m pip install -q $(TORCH_CPU); fi
+		$(PY) -m pip install -q --no-deps $(TORCH_CPU); fi
+	@# (--no-deps: only torch comes from the CPU index; the next step installs its dependencies)
 	$(PY) -m pip install -q -e ".[dev]"
 	@touch $(STAMP)
 
