@@ -155,6 +155,13 @@ def without_snakemake_marker(files: dict[str, object]) -> dict[str, object]:
     return {k: v for k, v in files.items() if Path(k).name != ".snakemake_timestamp"}
 
 
+def finished_files(files: dict[str, object]) -> dict[str, object]:
+    """``tree`` output without Snakemake's markers and without the temporaries of writers in
+    progress (``*.tmp*``, ``*.part``), which a resumed writer cleans up."""
+    return {k: v for k, v in without_snakemake_marker(files).items()
+            if not any(".tmp" in part or part.endswith(".part") for part in Path(k).parts)}
+
+
 def temps_under(root: Path) -> list[Path]:
     return [p for p in root.rglob("*") if ".tmp" in p.name or p.name.endswith(".part")]
 
@@ -519,16 +526,18 @@ def test_snakemake_chain_killed_and_rerun(tmp_path):
     assert not (run / SNAKE_TARGET).exists() or tree(run / SNAKE_TARGET) == reference
     res = _snakemake(run)
     if res.returncode != 0 and "IncompleteFilesException" in res.stderr:
-        # The kill fell between a job's end and Snakemake's bookkeeping: Snakemake cannot know the
-        # outputs are complete and asks for --rerun-incomplete. They must be complete (atomic writes):
+        # The kill fell while a job ran, or between its end and Snakemake's bookkeeping: Snakemake
+        # flags the outputs and asks for --rerun-incomplete. A directory output is then complete (only
+        # Snakemake's `.snakemake_timestamp` marker, written after the job, may be missing) or a
+        # resumable prefix (synth writes scene by scene, each atomically): every finished file in it
+        # must equal the reference's, and the re-run below must complete it.
         flagged = res.stderr.split("Incomplete files:", 1)[1].strip().split("\n\n", 1)[0].split()
-        # Snakemake writes a directory output's `.snakemake_timestamp` marker after the job, so a kill
-        # in that window leaves our data complete and only Snakemake's marker missing.
         for rel in flagged:
             p = run / rel
             if p.exists():
-                assert without_snakemake_marker(tree(p)) == without_snakemake_marker(tree(ref / rel)), \
-                    f"{rel} is flagged incomplete and differs from the reference"
+                expected = tree(ref / rel)
+                for k, fp in finished_files(tree(p)).items():
+                    assert expected.get(k) == fp, f"{rel}: {k} is flagged incomplete and differs from the reference"
         res = _snakemake(run, "--rerun-incomplete")
     assert res.returncode == 0, f"killed after {delay:.1f} s: re-run failed:\n{res.stderr[-3000:]}"
     assert_resumed_equal(reference, run / SNAKE_TARGET, f"Snakemake chain killed after {delay:.1f} s of {wall:.1f} s")
