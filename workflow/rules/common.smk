@@ -34,6 +34,8 @@ os.environ["YOPO_PYTHON"] = PY
 
 envvars:
     "YOPO_PYTHON",  # (set just above) passed on to the jobs of a cluster executor too
+
+
 WF = config["workflow"]
 SUITES = sorted(WF["suites"])
 DATASETS = sorted(WF["test_sets"])
@@ -76,9 +78,9 @@ _require_params_file_config()
 
 
 def _require_fixed_layout():
-    """The rules and dvc.yaml name data/ and results/ literally (DVC cannot template its outs from
-    params), so those two `paths` keys only steer the yopo commands: another value would split the
-    files between two trees. Refuse it instead of ignoring it."""
+    """The rules, dvc.yaml and the docs name data/ and results/ literally, so those two `paths` keys
+    only steer the yopo commands: another value would split the files between two trees. Refuse it
+    instead of ignoring it."""
     for key, fixed in (("data", "data"), ("results", "results")):
         if config["paths"][key] != fixed:
             raise WorkflowError(
