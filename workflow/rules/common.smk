@@ -419,14 +419,17 @@ def init_args(wildcards, input):
     return "--from-scratch" if src == "scratch" else f"--source {src} --weights {input.weights[0]}"
 
 
+def _sections_json(variant, sections):
+    """The named params sections of ``variant`` (a `run_variant` name) as canonical JSON: a rule's
+    rerun trigger for what its command reads."""
+    p = apply_variant(config, None if variant == "base" else variant)
+    return _json.dumps({k: p[k] for k in sections}, sort_keys=True)
+
+
 def bench_config(backbone):
     """The params sections `yopo bench` reads for ``backbone`` (its network and post-processing)."""
-    v = run_variant("nocs", backbone, "base")
-    p = apply_variant(config, None if v == "base" else v)
-    return _json.dumps({"model": p["model"], "evaluation": p["evaluation"]}, sort_keys=True)
+    return _sections_json(run_variant("nocs", backbone, "base"), ("model", "evaluation"))
 
 
 def init_model_config(wildcards):
-    v = init_variant(wildcards.backbone)
-    p = apply_variant(config, None if v == "base" else v)
-    return _json.dumps({"seed": p["seed"], "model": p["model"]}, sort_keys=True)
+    return _sections_json(init_variant(wildcards.backbone), ("seed", "model"))

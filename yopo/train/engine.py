@@ -29,7 +29,7 @@ from . import checkpoint as ckpt_mod
 from .checkpoint import CheckpointError, capture_rng_state, restore_rng_state, unwrap_model
 from .distributed import (DistInfo, ResumableDistributedSampler, SeededSampleDataset, all_reduce_sum, any_rank, max_over_ranks,
                           barrier, is_dist)
-from .logging import TrainLogger
+from .logging import TrainLogger, defined_or_none
 from .optim import ModelEMA, build_adamw, build_param_groups
 from .schedule import LRSchedule, pose_loss_factor
 from .settings import TrainSettings, derive_accumulation
@@ -383,8 +383,7 @@ class Trainer:
             with _preserve_rng(), torch.no_grad():
                 # an undefined metric (NaN: no ground truth of a kind in the split) is None, which
                 # the JSON summaries can hold, instead of an error that would stop the training
-                metrics = {k: None if isinstance(v, float) and not math.isfinite(v) else v
-                           for k, v in self.eval_fn(model, self.global_step, epoch).items()}
+                metrics = {k: defined_or_none(v) for k, v in self.eval_fn(model, self.global_step, epoch).items()}
             model.train(was_training)
             # the time budget and the logged minutes count training only
             self.eval_seconds += time.perf_counter() - t0

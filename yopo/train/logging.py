@@ -263,7 +263,7 @@ class TrainLogger:
                    "train": {k: v for k, v in train.items() if isinstance(v, (int, float)) and math.isfinite(v)},
                    # a metric without a defined value (NaN: no ground truth of a kind) is null, so a
                    # degenerate held-out split cannot stop the training at a strict-JSON write
-                   "eval": {k: _finite_or_none(_num(v)) for k, v in self.last_eval.items() if k not in ("step", "epoch")}}
+                   "eval": {k: defined_or_none(_num(v)) for k, v in self.last_eval.items() if k not in ("step", "epoch")}}
         write_json_atomic(self.run_dir / "metrics.json", summary)
 
     def close(self) -> None:
@@ -275,9 +275,11 @@ class TrainLogger:
             self._live = None
 
 
-def _finite_or_none(v: Any) -> Any:
-    """None for an undefined metric: NaN, or the empty cell it leaves in a table."""
-    return None if v == "" or isinstance(v, float) and not math.isfinite(v) else v
+def defined_or_none(v: Any) -> Any:
+    """None for an undefined metric: NaN or infinity, or the empty cell it leaves in a table."""
+    if isinstance(v, str):
+        return None if v == "" else v
+    return None if isinstance(v, float) and not math.isfinite(v) else v
 
 
 def _num(v: Any) -> Any:

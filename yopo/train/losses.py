@@ -37,8 +37,9 @@ time, with a third of the operations, which made a tiny CPU step 1.11x faster.
 
 num_boxes is the batch's GT count, all-reduced and divided by the world size when
 ``torch.distributed`` is initialised, at least 1 (as DINO); with gradient accumulation,
-:func:`accumulation_weights` re-weighs the micro-batches to the step's box count.  Keys in ``weight_dict`` a batch
-does not produce (no DN queries, no GT) are filled with zeros so logs keep their columns.
+:func:`accumulation_weights` re-weighs the micro-batches to the step's box count.  Keys in
+``weight_dict`` a batch does not produce (no DN queries, no GT) are filled with zeros so logs keep
+their columns.
 """
 
 from __future__ import annotations

@@ -56,7 +56,8 @@ def load_init_weights(model: nn.Module, path: str | Path) -> list[str]:
     sd = ckpt_mod.model_state_of(obj, path)
     meta = obj.get("meta") if isinstance(obj, dict) else None
     is_init_file = isinstance(meta, dict) and "source" in meta
-    kept, missing, unexpected, reshaped = init_fit({k: tuple(v.shape) for k, v in model.state_dict().items()},
+    own = model.state_dict()
+    kept, missing, unexpected, reshaped = init_fit({k: tuple(v.shape) for k, v in own.items()},
                                                    {k: tuple(v.shape) for k, v in sd.items()}, is_init_file)
     if missing or unexpected or reshaped:
         def head(xs: list[str]) -> str:
@@ -65,7 +66,6 @@ def load_init_weights(model: nn.Module, path: str | Path) -> list[str]:
             f"{path}: does not fit the model built from params (missing {len(missing)}: {head(missing)}; "
             f"unexpected {len(unexpected)}: {head(unexpected)}; shape mismatch {len(reshaped)}: {head(reshaped)}). "
             "Build the init file with `python -m yopo init` for the same variant")
-    own = model.state_dict()
     model.load_state_dict({k: v for k, v in sd.items() if k in own and k not in kept}, strict=False)
     return kept
 
