@@ -13,8 +13,8 @@ import torch
 from yopo.io import safe_torch_load
 from yopo.train.logging import read_eval_table, read_summary
 
-from .toy import (ToyStep, detection_step, flat_params, killed_writer_temp, make_detection_trainer, make_trainer,
-                  toy_settings)
+from .toy import (ToyStep, collate, detection_step, flat_params, killed_writer_temp, make_detection_trainer,
+                  make_trainer, toy_settings)
 
 
 def test_trainer_scales_the_pose_weights_until_the_lr_drop(tmp_path):
@@ -298,3 +298,20 @@ def test_cli_trains_tiny_yopo_end_to_end(tmp_path, tiny_index, capsys):
     assert main(ft) == 0
     lr = [float(r.split("\t")[3]) for r in (tmp_path / "rft" / "metrics" / "train.tsv").read_text().splitlines()[1:]]
     assert lr and all(v == pytest.approx(1e-5) for v in lr)
+
+def test_a_step_the_grad_scaler_skips_leaves_the_ema_alone(tmp_path):
+    # fp16's scaler skips the update of a step whose gradients overflowed; the average must skip it
+    # too (it would otherwise count the step and decay towards the unchanged weights)
+    tr = make_trainer(tmp_path, toy_settings(ema_enabled=True, ema_decay=0.9))
+    tr.scaler = torch.amp.GradScaler("cpu", init_scale=2.0 ** 10)  # the trainer's own is CUDA's (fp16 only)
+    items = [tr.dataset.dataset[i] for i in range(8)]
+    batches = iter([collate(items[i:i + 2]) for i in range(0, 8, 2)])  # two steps of 2 x 2 micro-batches
+    tr._train_step(batches, epoch=0, lr_dropped=False)  # a finite step: the average now lags the weights
+    raw1, avg1 = flat_params(tr.raw_model).clone(), flat_params(tr.ema.module).clone()
+    assert tr.ema.updates == 1 and not torch.equal(raw1, avg1)
+    hook = tr.raw_model.head.weight.register_hook(lambda g: torch.full_like(g, float("inf")))
+    tr._train_step(batches, epoch=0, lr_dropped=False)
+    hook.remove()
+    assert tr.scaler.get_scale() == 2.0 ** 9  # the scaler saw the overflow and skipped the update
+    assert torch.equal(flat_params(tr.raw_model), raw1)
+    assert torch.equal(flat_params(tr.ema.module), avg1) and tr.ema.updates == 1

@@ -349,10 +349,15 @@ class Trainer:
             raise NonFiniteLossError(
                 f"non-finite gradient norm at step {self.global_step + 1} (epoch {epoch + 1}) although every loss "
                 f"term was finite; stopped before the optimizer step; the last good checkpoint is {self._last_good()}")
+        scale = self.scaler.get_scale() if self.scaler.is_enabled() else None
         self.scaler.step(self.optimizer)
         self.scaler.update()
         self.optimizer.zero_grad(set_to_none=True)
-        if self.ema is not None:
+        # fp16's scaler skips the update of a step whose gradients overflowed and lowers its scale
+        # (it only lowers it then); the EMA skips that step too, or it would count it and decay
+        # towards weights the step never changed
+        skipped = scale is not None and self.scaler.get_scale() < scale
+        if self.ema is not None and not skipped:
             self.ema.update(self.model)
         return sums, gn
 
