@@ -71,15 +71,17 @@ def test_the_interpreter_path_is_no_reason_to_rerun(chain):
 
 
 def test_only_params_that_change_a_run_retrain_it(chain):
-    # logging / evaluation frequencies and the loader's workers and cache leave the model as it
-    # is (yopo.config.RESUME_FREE_PARAMS); a loss weight does not
+    # logging / evaluation frequencies, the loader's workers and cache and the number of processes
+    # a run is spread over leave the model as it is (yopo.config.RESUME_FREE_PARAMS; the process
+    # count is a resource of the job); a loss weight does not
     clone, _ = chain
     original = (clone / "params.yaml").read_text(encoding="utf-8")
     try:
         # in the variants the demo's runs read (they override the top-level sections)
         edit_params(clone, {"variants": {
             "synthetic_demo": {"overrides": {"train": {"log_every_steps": 7, "eval_max_images": 1}}},
-            "tiny": {"overrides": {"data": {"loader": {"cache_gb": 0.5}}}}}})
+            "tiny": {"overrides": {"data": {"loader": {"cache_gb": 0.5}}}}},
+            "distributed": {"gpus_per_node": 2}, "workflow": {"backbones": {"tiny": {"cpu_processes": 2}}}})
         r = snakemake(clone, *_targets(), "-n")
         assert r.returncode == 0 and "Nothing to be done" in r.stdout, r.stdout[-2000:]
         edit_params(clone, {"loss": {"depth": 40.0}})

@@ -103,7 +103,7 @@ def test_a_moved_results_tree_is_refused_with_the_key(tmp_path):
     assert r.returncode != 0 and "paths.results: 'elsewhere'" in r.stdout, r.stdout[-2000:]
 
 
-def test_cpu_processes_launch_torchrun_on_cpu(tmp_path):
+def test_cpu_processes_train_in_as_many_processes(tmp_path):
     clone = fresh_clone(tmp_path)
     def train_command(out: str) -> tuple[int, str]:
         line = next(x for x in out.splitlines() if "OMP_NUM_THREADS=" in x and " -m yopo train " in x)
@@ -112,13 +112,13 @@ def test_cpu_processes_launch_torchrun_on_cpu(tmp_path):
     r = snakemake(clone, "results/synthetic_tiny_joint.json", "-n", "-p", "--cores", "2")
     assert r.returncode == 0, r.stdout[-3000:]
     threads, line = train_command(r.stdout)
-    assert threads == 2 and "torch.distributed.run" not in line, line
+    assert threads == 2 and "-m yopo train --nproc-per-node 1 " in line, line
     edit_params(clone, {"workflow": {"backbones": {"tiny": {"cpu_processes": 2}}}})
     r = snakemake(clone, "results/synthetic_tiny_joint.json", "-n", "-p", "--cores", "2")
     assert r.returncode == 0, r.stdout[-3000:]
     threads, line = train_command(r.stdout)
     # two Gloo processes share the job's cores
-    assert threads == 1 and "--standalone --nproc_per_node 2 -m yopo train" in line, line
+    assert threads == 1 and "-m yopo train --nproc-per-node 2 " in line, line
 
 
 @pytest.fixture(scope="module")

@@ -196,7 +196,7 @@ def run_variant(suite, backbone, variant):
 # change re-runs exactly the runs it affects), less the keys a run may also resume under
 # (yopo.config.RESUME_FREE_PARAMS: logging and evaluation frequencies, loader workers and cache,
 # `data.prepare` and `data.synthetic`, which reach a run through its index, and `distributed`,
-# whose process count reaches it through the launcher).
+# whose process count reaches it as a resource).
 TRAIN_SECTIONS = ("seed", "model", "matcher", "loss", "train", "finetune", "data")
 
 
@@ -281,16 +281,6 @@ def processes(wildcards):
     and scored lower in the demo's 15 minutes.)"""
     n = gpus(wildcards)
     return n if n else WF["backbones"][wildcards.backbone].get("cpu_processes", 1)
-
-
-def launcher(wildcards):
-    """The interpreter's arguments: torchrun (`-m torch.distributed.run`) with one process per GPU
-    (or per `cpu_processes`), or plain `-m yopo` for a single process (the interpreter is
-    $YOPO_PYTHON, above)."""
-    n = processes(wildcards)
-    if n == 1 and gpus(wildcards) == 0:
-        return "-m yopo"
-    return f"-m torch.distributed.run --standalone --nproc_per_node {n} -m yopo"
 
 
 def train_threads(wildcards):

@@ -9,8 +9,10 @@
 # picks up where it stopped. A params.yaml edit that changes what a run computes re-runs the job too;
 # `--restart-if-changed` then moves the old run to <run>/superseded/<time>/ and trains the edited
 # configuration from the start (resuming the old run's checkpoint would mix two configurations).
-# GPU backbones launch torchrun with distributed.gpus_per_node processes; CPU backbones (tiny) run
-# one process.
+# GPU backbones train in distributed.gpus_per_node processes (`yopo train --nproc-per-node` starts
+# torchrun), CPU backbones (tiny) in workflow.backbones.<b>.cpu_processes (1: no torchrun). The process
+# and thread counts are resources, not params: how a run is spread over the hardware is no rerun
+# trigger (the global batch, train.global_batch_size, is, through the training params).
 
 
 rule train_joint:
@@ -27,18 +29,19 @@ rule train_joint:
     benchmark:
         "benchmarks/train/{suite}_{backbone}_{variant}_joint.tsv"
     params:
-        launcher=launcher,
         variant=lambda wc: run_variant(wc.suite, wc.backbone, wc.variant),
         run=lambda wc: run_dir(wc.suite, wc.backbone, wc.variant, "joint"),
         config=lambda wc: train_config(wc, "joint"),
-        omp=omp_threads,
     threads: train_threads
     resources:
         gpu=gpus,
+        train_processes=processes,
+        omp_threads=omp_threads,
         mem_mb=mem_mb,
         runtime=runtime_min,
     shell:
-        "OMP_NUM_THREADS={params.omp} $YOPO_PYTHON {params.launcher} train --params params.yaml --variant {params.variant}"
+        "OMP_NUM_THREADS={resources.omp_threads} $YOPO_PYTHON -m yopo train --nproc-per-node {resources.train_processes}"
+        " --params params.yaml --variant {params.variant}"
         " --train-index {input.train} --val-index {input.val} --init {input.init}"
         " --out {params.run} --resume --restart-if-changed 2>&1 | tee -a {log}"
 
@@ -57,17 +60,18 @@ rule train_rft:
     benchmark:
         "benchmarks/train/{suite}_{backbone}_{variant}_rft.tsv"
     params:
-        launcher=launcher,
         variant=lambda wc: run_variant(wc.suite, wc.backbone, wc.variant),
         run=lambda wc: run_dir(wc.suite, wc.backbone, wc.variant, "rft"),
         config=lambda wc: train_config(wc, "rft"),
-        omp=omp_threads,
     threads: train_threads
     resources:
         gpu=gpus,
+        train_processes=processes,
+        omp_threads=omp_threads,
         mem_mb=mem_mb,
         runtime=runtime_min,
     shell:
-        "OMP_NUM_THREADS={params.omp} $YOPO_PYTHON {params.launcher} train --params params.yaml --variant {params.variant}"
+        "OMP_NUM_THREADS={resources.omp_threads} $YOPO_PYTHON -m yopo train --nproc-per-node {resources.train_processes}"
+        " --params params.yaml --variant {params.variant}"
         " --train-index {input.train} --val-index {input.val} --init {input.init} --finetune"
         " --out {params.run} --resume --restart-if-changed 2>&1 | tee -a {log}"

@@ -3,7 +3,7 @@
 Examples::
 
     # joint CAMERA25 + REAL275 training (paper: 12 epochs, global batch 16) on 4 GPUs
-    torchrun --nproc_per_node=4 -m yopo train --params params.yaml \\
+    python -m yopo train --nproc-per-node 4 --params params.yaml \\
         --train-index results/index/camera25_train results/index/real275_train \\
         --val-index results/index/real275_test --init results/init/r50_nocs_init.pth \\
         --out results/train/nocs_r50/joint --resume
@@ -19,8 +19,8 @@ Examples::
 
 Outputs in ``--out``: ``model.pt`` (inference weights), ``checkpoints/last.pt`` (resumable state),
 ``metrics/train.tsv``, ``metrics/eval.tsv``, ``metrics.json`` and ``train_summary.json``.
-Multi-GPU runs are started by ``torchrun`` (its environment selects DDP); a plain call is one
-process. ``--resume`` continues from ``checkpoints/last.pt`` when there is one and starts
+Multi-GPU runs are started by ``torchrun`` (its environment selects DDP), or by ``--nproc-per-node
+N``, which starts torchrun itself (``--standalone``, one node); a plain call is one process. ``--resume`` continues from ``checkpoints/last.pt`` when there is one and starts
 fresh otherwise; without it an existing checkpoint is an error. ``--branch-from CKPT`` starts a
 new run folder from another run's checkpoint with other params (a paired ablation: both share every
 step up to it), e.g. from the lr drop of a run trained with ``train.keep_checkpoint_steps``.
@@ -29,6 +29,8 @@ step up to it), e.g. from the lr drop of a run trained with ``train.keep_checkpo
 from __future__ import annotations
 
 import argparse
+import os
+import shlex
 
 HELP = "Train or fine-tune YOPO (one stage) into a run folder; resumable, DDP via torchrun."
 
@@ -55,14 +57,23 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "train.keep_checkpoint_steps) with these params, for a paired ablation from that step")
     parser.add_argument("--finetune", action="store_true", help="RFT: use the finetune.* schedule (needs --init)")
     parser.add_argument("--device", default="auto", help="auto (CUDA when available), cpu, cuda or cuda:N")
+    parser.add_argument("--nproc-per-node", type=int, default=1, metavar="N",
+                        help="train in N processes on this machine, started through torchrun (one per GPU, or "
+                             "DDP on Gloo on CPU); default 1: this process. Inside a torchrun worker it is ignored")
 
 
 def run(args: argparse.Namespace) -> int:
     from ..config import load_params
-    from ..train.distributed import cleanup_distributed
+    from ..train.distributed import cleanup_distributed, launched_by_torchrun, torchrun_command
     from ..train.stage import run_training
 
-    params = load_params(args.params, variant=args.variant, overrides=args.overrides)
+    params = load_params(args.params, variant=args.variant, overrides=args.overrides)  # errors once, here
+    if args.nproc_per_node != 1 and not launched_by_torchrun():
+        # become torchrun (same pid, so a scheduler's signals reach it); the workers get the same
+        # arguments and, started by torchrun, train
+        cmd = torchrun_command(args.nproc_per_node, args._argv)
+        print("launching: " + shlex.join(cmd), flush=True)
+        os.execv(cmd[0], cmd)
     try:
         result = run_training(params, args.train_index, args.out, val_index=args.val_index, init=args.init,
                               resume=args.resume, finetune=args.finetune, device=args.device,

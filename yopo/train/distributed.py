@@ -3,7 +3,8 @@
 ``torchrun --nproc_per_node=G [--nnodes=N ...] -m yopo train ...`` sets ``RANK``,
 ``WORLD_SIZE``, ``LOCAL_RANK`` and ``MASTER_ADDR/PORT``; :func:`init_distributed` reads them
 and joins the group with NCCL on CUDA and Gloo on CPU. A plain ``python -m yopo train`` is
-a world of size 1 and needs no process group.
+a world of size 1 and needs no process group; ``python -m yopo train --nproc-per-node G ...``
+starts torchrun itself (:func:`torchrun_command`), which is how the Snakemake rules launch it.
 
 The sampler (:class:`ResumableDistributedSampler`) is ``torch.utils.data.DistributedSampler``
 re-thought for exact resumption: the permutation of an epoch is a pure function of
@@ -20,13 +21,16 @@ from __future__ import annotations
 import datetime
 import os
 import random
+import sys
 from dataclasses import dataclass
-from typing import Any, Iterator
+from typing import Any, Iterator, Sequence
 
 import numpy as np
 import torch
 import torch.distributed as dist
 from torch.utils.data import Dataset, Sampler
+
+from ..io import ConfigError
 
 
 @dataclass(frozen=True)
@@ -50,6 +54,15 @@ class DistInfo:
 def launched_by_torchrun() -> bool:
     """True when ``torchrun`` (or another launcher following its env contract) started us."""
     return "RANK" in os.environ and "WORLD_SIZE" in os.environ
+
+
+def torchrun_command(nproc_per_node: int, yopo_args: Sequence[str], python: str = sys.executable) -> list[str]:
+    """The command that runs ``python -m yopo <yopo_args>`` as ``nproc_per_node`` torchrun workers on
+    this machine (``--standalone``: one node, a free rendezvous port), with the same interpreter."""
+    if int(nproc_per_node) < 1:
+        raise ConfigError(f"--nproc-per-node: {nproc_per_node} must be at least 1")
+    return [python, "-m", "torch.distributed.run", "--standalone", f"--nproc_per_node={int(nproc_per_node)}",
+            "-m", "yopo", *yopo_args]
 
 
 def init_distributed(device_type: str | None = None, timeout_minutes: float = 30.0) -> DistInfo:
