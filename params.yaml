@@ -345,7 +345,7 @@ variants:
       loss: {rot: 5.0, depth: 50.0, scale: 50.0}
       data: {loader: {box_source: direct}}
   t3_r50_final:
-    description: "Table 3 row 7 (shaded, Table 1 YOPO R50): box-conditioned centre and depth (numbers = Table 5 row 5)"
+    description: "Table 3 row 7 (shaded, Table 2 YOPO R50): box-conditioned centre and depth (numbers = Table 5 row 5)"
     table: table3_components
     row: "R50 | BC center, z | Aug v | CW v | WS v | RFT x"
     same_as: t5_r50_bc_center_z
@@ -367,7 +367,7 @@ variants:
       loss: {rot: 5.0, depth: 50.0, scale: 50.0}
       data: {loader: {box_source: direct}}
   t3_swinl_final:
-    description: "Table 3 row 9 (shaded, Table 1 YOPO Swin-L): the final configuration with Swin-L"
+    description: "Table 3 row 9 (shaded, Table 2 YOPO Swin-L): the final configuration with Swin-L"
     table: table3_components
     row: "Swin-L | BC center, z | Aug v | CW v | WS v | RFT x"
     overrides:
@@ -377,7 +377,7 @@ variants:
       loss: {rot: 5.0, depth: 50.0, scale: 50.0}
       data: {loader: {box_source: direct}}
   t3_swinl_final_rft:
-    description: "Table 3 row 10 (shaded, Table 1 YOPO Swin-L*, Table 7 REAL275 YOPO): Swin-L fine-tuned on REAL275"
+    description: "Table 3 row 10 (shaded, Table 2 YOPO Swin-L*, Table 7 REAL275 YOPO): Swin-L fine-tuned on REAL275"
     table: table3_components
     row: "Swin-L | BC center, z | Aug v | CW v | WS v | RFT v"
     stage: rft

@@ -29,14 +29,15 @@ from typing import Any, Callable, Iterator, Mapping, Sequence
 import torch
 from torch import nn
 
+from .evaluation.paper_numbers import INFERENCE_MS as _PAPER
 from .io import ConfigError
 
 __all__ = ["PAPER_MS", "PARTS", "benchmark_model", "time_breakdown"]
 
-#: The paper's figures (ms per image on one RTX A6000), by backbone.
+#: The paper's figures (ms per image on one RTX A6000), by backbone (from yopo.evaluation.paper_numbers).
 PAPER_MS: dict[str, dict[str, float]] = {
-    "r50": {"backbone": 7.4, "transformer": 33.1, "pose_head": 9.1, "total": 49.7},
-    "swinl": {"backbone": 49.1, "transformer": 66.1, "pose_head": 9.1, "total": 124.5},
+    key: {part: float(_PAPER[label][f"{part}_ms"]) for part in ("backbone", "transformer", "pose_head", "total")}
+    for key, label in (("r50", "R50"), ("swinl", "Swin-L"))
 }
 #: The parts of the breakdown, with the attribute names of the modules they time.
 PARTS: dict[str, tuple[str, ...]] = {

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import re
 
 import numpy as np
 import pytest
@@ -12,7 +13,8 @@ from yopo.cli import main
 from yopo.config import DEFAULT_PARAMS
 from yopo.evaluation import paper_numbers as P
 from yopo.evaluation.io import write_predictions
-from yopo.evaluation.tables import TABLE_TARGETS, build_tables, render_tables
+from yopo.evaluation.tables import SCALE_WEIGHT_NOTE, TABLE_TARGETS, build_tables, render_tables, to_markdown
+from yopo.io import DataError
 
 from eval_builders import random_records
 
@@ -65,6 +67,7 @@ def test_tables_render_ours_paper_delta_and_not_run(tmp_path):
     assert "real275_r50_joint.json" in md
     csv_text = (tmp_path / "table7_rgbd_housecat.csv").read_text()
     assert "REAL275,RGB | YOPO (Ours),ours,nocs,real275_swinl.json" in csv_text
+    assert r"REAL275 RGB-D \textbar{} NOCS" in (tmp_path / "table7_rgbd_housecat.tex").read_text()
     tex = (tmp_path / "table3_components.tex").read_text()
     assert r"\begin{tabular}" in tex and "n/r" in tex
     assert all(p.exists() for paths in written.values() for p in paths)
@@ -90,6 +93,67 @@ def test_table_targets_cover_params_variants():
         assert in_params == in_targets, (full, in_params ^ in_targets)
     # every paper row has a target and vice versa
     assert {label for label, _ in TABLE_TARGETS["table3_components"]} == set(P.TABLE3)
+
+
+def _markdown_cells(line: str) -> list[str]:
+    """The cells of a GFM table row: split at every "|" that is not escaped."""
+    return [c.strip().replace(r"\|", "|") for c in re.split(r"(?<!\\)\|", line.strip())[1:-1]]
+
+
+def test_markdown_cells_stay_under_their_headers():
+    # Table 7's row labels hold a "|" ("RGB-D | NOCS"): unescaped, it shifted every number one column right
+    mean = {k: float(i) for i, k in enumerate(KEYS)}
+    tables = build_tables({"real275_swinl.json": {"protocol": "nocs", "mean": mean},
+                           "housecat6d_swinl.json": {"protocol": "housecat", "mean": mean}})
+    for t in tables:
+        lines = [x for x in to_markdown(t).splitlines() if x.startswith("| ")]
+        head = _markdown_cells(lines[0])
+        assert len(lines) == 1 + len(t.rows), t.name
+        for line in lines[1:]:
+            assert len(_markdown_cells(line)) == len(head), (t.name, line)
+    t7 = next(t for t in tables if t.name == "table7_rgbd_housecat")
+    rows = {tuple(_markdown_cells(x)[:2]): dict(zip(_markdown_cells(to_markdown(t7).splitlines()[2]),
+                                                    _markdown_cells(x)))
+            for x in to_markdown(t7).splitlines()[4:] if x.startswith("| ")}
+    assert rows[("REAL275 RGB-D | NOCS", "paper")]["IoU50"] == "78.0"  # paper Table 7, NOCS on REAL275
+    ours = rows[("HouseCat6D RGB | YOPO (Ours)", "ours")]
+    assert ours["IoU25"] == f"{mean['IoU25']:.1f}" and ours["10deg10cm"] == f"{mean['10deg10cm']:.1f}"
+
+
+@pytest.mark.parametrize("content, expected", [
+    ({"protocol": "nocs", "mean": {"IoU50": 1.0}}, "no IoU75"),  # a metrics file of another format
+    ({"protocol": "nocs", "mean": {**dict.fromkeys(KEYS, 1.0), "IoU50": "80"}}, "IoU50 = '80'"),
+    ([1, 2], "expected a JSON object, found list"),
+])
+def test_a_bad_metrics_file_is_an_error_naming_it_not_a_blank_cell(tmp_path, content, expected):
+    (tmp_path / "real275_swinl.json").write_text(json.dumps(content))
+    with pytest.raises(DataError, match=re.escape(expected)) as err:
+        build_tables(tmp_path)
+    assert "real275_swinl.json" in str(err.value)
+    (tmp_path / "real275_swinl.json").write_bytes(b"\xff")
+    with pytest.raises(DataError, match="real275_swinl.json: not UTF-8"):
+        build_tables(tmp_path)
+
+
+def test_an_undefined_metric_stays_a_blank_cell():
+    mean = {**dict.fromkeys(KEYS, 1.0), "10deg": None}  # written as null (no ground truth of the kind)
+    t2 = build_tables({"real275_swinl.json": {"protocol": "nocs", "mean": mean}})[0]
+    ours = next(r for r in t2.rows if r.file == "real275_swinl.json" and r.source == "ours")
+    assert ours.cells["10deg"] is None and ours.cells["IoU50"] == 1.0
+
+
+def test_the_scale_weight_note_says_what_params_yaml_trains():
+    # the note's facts, from params.yaml: the main runs at the text's lambda_scale 5, the rows of Tables 3
+    # and 5 that print the final model's numbers at the ablation tables' 50
+    from yopo.config import load_params
+
+    assert load_params(DEFAULT_PARAMS)["loss"]["scale"] == 5.0
+    for v in ("t3_r50_final", "t3_r50_final_rft", "t3_swinl_final", "t3_swinl_final_rft", "t5_r50_bc_center_z"):
+        assert load_params(DEFAULT_PARAMS, variant=v)["loss"]["scale"] == 50.0, v
+    assert P.TABLE3["t3_r50_final"] == P.TABLE2["REAL275"]["YOPO R50"] == P.TABLE5["t5_r50_bc_center_z"]
+    notes = {t.name: t.notes for t in build_tables({})}
+    for name in ("table2_comparison", "table3_components", "table5_box_conditioning", "table7_rgbd_housecat"):
+        assert SCALE_WEIGHT_NOTE in notes[name], name
 
 
 def test_paper_numbers_spot_checks():

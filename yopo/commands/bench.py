@@ -1,6 +1,6 @@
 """``python -m yopo bench``: the paper's inference-time breakdown (backbone, transformer, pose head).
 
-    python -m yopo bench --variant swinl --device cuda --out results/bench/swinl.json
+    python -m yopo bench --variant swinl --device cuda --out results/bench/inference_swinl.json
 
 The JSON has ``total_ms, fps, backbone_ms, transformer_ms, pose_head_ms`` (what ``yopo tables``
 puts in tables/inference_time.md), the device, and the full breakdown under ``ms_per_image``.

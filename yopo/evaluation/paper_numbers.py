@@ -119,8 +119,9 @@ TABLE7: dict[str, dict[str, dict[str, float | None]]] = {
 
 #: Inference time (paper, "Inference Time & Bottleneck Analysis"; RTX A6000, ms per image).
 INFERENCE_MS: dict[str, dict[str, float | None]] = {
-    "R50": {"total_ms": 49.7, "fps": 20.0, "backbone_ms": 7.4, "transformer_ms": 33.1, "pose_head_ms": 9.1},
-    "Swin-L": {"total_ms": 124.5, "fps": 8.0, "backbone_ms": 49.1, "transformer_ms": 66.1, "pose_head_ms": 9.1},
+    # the paper rounds its FPS ("~20", "~8"); the exact value is that of its ms per image
+    "R50": {"total_ms": 49.7, "fps": 1000 / 49.7, "backbone_ms": 7.4, "transformer_ms": 33.1, "pose_head_ms": 9.1},
+    "Swin-L": {"total_ms": 124.5, "fps": 1000 / 124.5, "backbone_ms": 49.1, "transformer_ms": 66.1, "pose_head_ms": 9.1},
 }
 INFERENCE_DEVICE = "RTX A6000 (paper)"
 

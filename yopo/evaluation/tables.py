@@ -14,12 +14,12 @@ from __future__ import annotations
 
 import csv
 import io
-import json
+import math
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Mapping
 
-from ..io import DataError, write_text_atomic
+from ..io import DataError, read_json, write_text_atomic
 from . import paper_numbers as P
 
 # --------------------------------------------------------------------------- which file fills which row
@@ -51,11 +51,14 @@ TABLE_TARGETS: dict[str, list[tuple[str, str]]] = {
     ],
 }
 
-#: Protocol the paper's numbers of each table are compared under (our files record theirs).
-TABLE_PROTOCOL: dict[str, str] = {
-    "table2_comparison": "nocs", "table3_components": "nocs", "table4_matching": "nocs",
-    "table5_box_conditioning": "nocs", "table6_box_supervision": "nocs", "table7_rgbd_housecat": "nocs/housecat",
-}
+#: Which configuration the rows that carry the final model's paper numbers were trained with. The
+#: paper's text adopts lambda_scale = 5 (Sec. "Loss", and Table 4's discussion); its tables chain at 50
+#: (Table 3 row 6 = Table 4's MC 5/50/50 row, whose numbers the text quotes for "5/50/5"). Both are run.
+SCALE_WEIGHT_NOTE = (
+    "lambda_scale: the main runs (Tables 2 and 7) use the text's final weights 5/50/5 (params.yaml loss); "
+    "Table 3 rows 7-10 and Table 5 row 5, which print the same paper numbers, follow the ablation tables' "
+    "chain at 5/50/50 (Table 3 row 6 = Table 4 row 5) and are separate runs: the paper's two readings side by side."
+)
 
 INFERENCE_KEYS = ("total_ms", "fps", "backbone_ms", "transformer_ms", "pose_head_ms")
 """Keys read from an inference-time JSON (``bench/inference_*.json``); ``device`` is shown too."""
@@ -96,15 +99,32 @@ SYNTHETIC_METRICS = ("IoU25", "IoU50", "IoU75", "5deg2cm", "5deg5cm", "10deg2cm"
 
 
 def _load(source: Path | Mapping[str, Any], rel: str) -> dict[str, Any] | None:
+    """The metrics (or bench) file ``rel`` as a mapping; None where it does not exist (not run yet)."""
     if isinstance(source, Mapping):
-        return source.get(rel)
-    path = Path(source) / rel
-    if not path.is_file():
-        return None
-    try:
-        return json.loads(path.read_text(encoding="utf-8"))
-    except json.JSONDecodeError as exc:
-        raise DataError(f"{path}: not valid JSON ({exc})") from None
+        data, where = source.get(rel), rel
+    else:
+        path = Path(source) / rel
+        if not path.exists():
+            return None
+        data, where = read_json(path), str(path)
+    if data is not None and not isinstance(data, Mapping):
+        raise DataError(f"{where}: expected a JSON object, found {type(data).__name__}")
+    return data
+
+
+def _values(data: Mapping[str, Any], keys: tuple[str, ...], where: str) -> dict[str, float | None]:
+    """``data[k]`` for every k of ``keys``: a number, or None where the file records it as undefined.
+    A key that is absent is an error, so that a file of another format cannot pass as a paper's "-"."""
+    missing = [k for k in keys if k not in data]
+    if missing:
+        raise DataError(f"{where}: no {', '.join(missing)} (have: {', '.join(map(str, data)) or 'nothing'})")
+    out: dict[str, float | None] = {}
+    for k in keys:
+        v = data[k]
+        if v is not None and (isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v)):
+            raise DataError(f"{where}: {k} = {v!r} is not a finite number or null")
+        out[k] = None if v is None else float(v)
+    return out
 
 
 def _metric_rows(section: str, label: str, paper: Mapping[str, float | None] | None, metrics: tuple[str, ...],
@@ -122,12 +142,12 @@ def _metric_rows(section: str, label: str, paper: Mapping[str, float | None] | N
     if not isinstance(mean, Mapping):
         raise DataError(f"{rel}: field mean missing (not a metrics file)")
     proto = str(data.get("protocol", "?"))
-    if expected_protocol and proto not in expected_protocol.split("/"):
+    if expected_protocol and proto != expected_protocol:
         proto += f" (paper table: {expected_protocol})"
-    ours = {m: mean.get(m) for m in metrics}
+    ours: dict[str, float | str | None] = dict(_values(mean, metrics, f"{rel}: mean"))
     rows.append(Row(section, label, "ours", proto, rel, ours))
     if paper is not None:
-        delta = {m: (None if ours[m] is None or paper.get(m) is None else float(ours[m]) - float(paper[m]))
+        delta = {m: (None if ours[m] is None or paper.get(m) is None else float(ours[m]) - float(paper[m]))  # type: ignore[arg-type]
                  for m in metrics}
         rows.append(Row(section, label, "delta", "", rel, delta))
     return rows
@@ -164,6 +184,7 @@ def build_tables(source: str | Path | Mapping[str, Any]) -> list[Table]:
         "Our rows use the metrics file's protocol (nocs = object-deformnet compute_mAP, the DMSR/MonoDiff9D family). "
         "The paper does not state its evaluation code; LaPose and GIVEPose report the strict (eval_utils_cass) protocol.",
         "YOPO Swin-L = joint CAMERA+REAL training; YOPO Swin-L* = + REAL275 fine-tuning.",
+        SCALE_WEIGHT_NOTE,
     ]))
     # Tables 3-6
     for name, paper_rows in (("table3_components", P.TABLE3), ("table4_matching", P.TABLE4),
@@ -172,8 +193,10 @@ def build_tables(source: str | Path | Mapping[str, Any]) -> list[Table]:
         for variant, rel in TABLE_TARGETS[name]:
             label = f"{variant} ({desc[variant]})" if desc.get(variant) else variant
             rows += _metric_rows("REAL275", label, paper_rows.get(variant), P.T2_METRICS, rel, src, "nocs")
-        tables.append(Table(name, TITLES[name], P.T2_METRICS, rows,
-                            ["Rows are params.yaml variants; results from ablation/<table>/<variant>.json."]))
+        notes = ["Rows are params.yaml variants; results from ablation/<table>/<variant>.json."]
+        if name in ("table3_components", "table5_box_conditioning"):
+            notes.append(SCALE_WEIGHT_NOTE)
+        tables.append(Table(name, TITLES[name], P.T2_METRICS, rows, notes))
     # Table 7
     rows = []
     for ds, metrics, proto in (("REAL275", P.T7_REAL_METRICS, "nocs"), ("HouseCat6D", P.T7_HOUSECAT_METRICS, "housecat")):
@@ -184,6 +207,7 @@ def build_tables(source: str | Path | Mapping[str, Any]) -> list[Table]:
     tables.append(Table("table7_rgbd_housecat", TITLES["table7_rgbd_housecat"], all7, rows, [
         "REAL275 rows: IoU25 not in the paper; HouseCat6D rows: IoU75 not in the paper (shown as -).",
         "HouseCat6D uses the housecat protocol (VI-Net evaluate_housecat: 10 classes, bottle/can/glass symmetric).",
+        SCALE_WEIGHT_NOTE,
     ]))
     # the embedded synthetic default (no paper row: the scenes are ours)
     rows = []
@@ -201,11 +225,11 @@ def build_tables(source: str | Path | Mapping[str, Any]) -> list[Table]:
         if data is None:
             rows.append(Row("", label, "ours", "-", rel, {k: "not run" for k in INFERENCE_KEYS}))
             continue
-        ours = {k: data.get(k) for k in INFERENCE_KEYS}
+        ours = _values(data, INFERENCE_KEYS, rel)
         rows.append(Row("", label, "ours", str(data.get("device", "?")), rel, ours))
         rows.append(Row("", label, "delta", "", rel, {
             k: (None if ours[k] is None or P.INFERENCE_MS[label].get(k) is None
-                else float(ours[k]) - float(P.INFERENCE_MS[label][k])) for k in INFERENCE_KEYS}))
+                else ours[k] - float(P.INFERENCE_MS[label][k])) for k in INFERENCE_KEYS}))  # type: ignore[operator]
     tables.append(Table("inference_time", TITLES["inference_time"], INFERENCE_KEYS, rows,
                         ["The protocol column holds the device for timing rows."]))
     return tables
@@ -222,13 +246,18 @@ def _fmt(v: float | str | None, source: str) -> str:
     return f"{v:+.1f}" if source == "delta" else f"{v:.1f}"
 
 
+def _md_row(cells: list[str]) -> str:
+    # a raw "|" inside a cell (Table 7's "RGB-D | NOCS") would start a new column
+    return "| " + " | ".join(c.replace("|", r"\|") for c in cells) + " |"
+
+
 def to_markdown(t: Table) -> str:
     head = ["row", "source", "protocol / device", *t.metrics]
-    lines = [f"## {t.title}", "", "| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    lines = [f"## {t.title}", "", _md_row(head), "|" + "---|" * len(head)]
     for r in t.rows:
         label = f"{r.section} {r.label}".strip()
         src = {"paper": "paper", "ours": "ours", "delta": "Δ ours−paper"}[r.source]
-        lines.append("| " + " | ".join([label, src, r.protocol] + [_fmt(r.cells.get(m), r.source) for m in t.metrics]) + " |")
+        lines.append(_md_row([label, src, r.protocol] + [_fmt(r.cells.get(m), r.source) for m in t.metrics]))
     missing = sorted({r.file for r in t.rows if r.source == "ours" and r.protocol == "-"})
     lines.append("")
     lines += [f"- {n}" for n in t.notes]
@@ -249,7 +278,7 @@ def to_csv(t: Table) -> str:
 
 def _tex(s: str) -> str:
     for a, b in (("\\", r"\textbackslash{}"), ("_", r"\_"), ("%", r"\%"), ("&", r"\&"), ("#", r"\#"),
-                 ("*", r"$^*$"), ("Δ", r"$\Delta$"), ("−", "-")):
+                 ("*", r"$^*$"), ("Δ", r"$\Delta$"), ("−", "-"), ("|", r"\textbar{}")):
         s = s.replace(a, b)
     return s
 
@@ -287,5 +316,5 @@ def render_tables(metrics_dir_or_mapping: str | Path | Mapping[str, Any], out_di
     return written
 
 
-__all__ = ["TABLE_TARGETS", "TABLE_PROTOCOL", "INFERENCE_KEYS", "Table", "Row", "build_tables", "render_tables",
+__all__ = ["TABLE_TARGETS", "INFERENCE_KEYS", "SCALE_WEIGHT_NOTE", "Table", "Row", "build_tables", "render_tables",
            "to_markdown", "to_csv", "to_latex"]
