@@ -31,7 +31,8 @@ data:
     min_objects: 1                   # NOCS-category objects per scene (inclusive range)
     max_objects: 6
     max_distractors: 2               # class-0 clutter objects per scene (0..max)
-    frames_per_scene: 2              # REAL-like views per scene_k folder (CAMERA folders always hold 10);
+    frames_per_scene: 2              # REAL-like views per scene_k folder (CAMERA folders hold 10, the last one
+                                     # fewer if camera.train/test is not a multiple of 10);
                                      # few views, many scenes: a held-out score that measures generalisation
     models_per_class: 16             # procedural model pool per category and split
     camera_distance: [0.3, 1.5]      # metres from the camera to the look-at point on the table
@@ -39,7 +40,8 @@ data:
     azimuth_sweep_deg: 35            # camera azimuth spread around a scene's base azimuth
     handle_hidden_prob: 0.3          # a mug is turned with its handle away from the camera (~1/3 of mugs end up hidden)
     handle_visible_min_fraction: 0.1 # handle visible when >= this fraction of its silhouette shows
-    depth_noise_mm: 0.0              # Gaussian noise on stored depth (0: exact)
+    depth_noise_mm: 0.0              # std (mm) of Gaussian noise on REAL-like depth files (0: exact); CAMERA-like
+                                     # depth stays exact: it is rendered, as in the real CAMERA25
     color_noise_max: 3.0             # max std of colour pixel noise (8-bit units)
     png_compression: 1               # cv2 PNG level 0-9 (generator speed vs. disk)
   loader:

@@ -7,7 +7,7 @@ import pytest
 
 from nocs_fixture import make_split
 from yopo.data.index import load_index
-from yopo.data.nocs import mug_shift, prepare_nocs
+from yopo.data.nocs import MUG_SPECIAL_SHIFTS, mug_shift, nocs_source, prepare_nocs
 from yopo.geometry.rotations import is_rotation, rotation_angle_deg
 
 CASES = [  # (flavour, split, dataset, rot tol deg, t tol cm, size tol mm)
@@ -74,19 +74,16 @@ def synthetic_root(tmp_path_factory):
     return root
 
 
-@pytest.mark.parametrize("dataset,split,flavour,rtol,ttol", [
-    ("synthetic_real", "train", "real", 0.3, 0.2), ("synthetic_camera", "train", "camera", 0.3, 0.1),
-    ("synthetic_real", "test", "real", 1e-3, 1e-6), ("synthetic_camera", "test", "camera", 1e-3, 1e-6)])
-def test_synthetic_poses_recovered(synthetic_root, tmp_path, dataset, split, flavour, rtol, ttol):
+def assert_index_matches_render(ix, flavour, split, rtol, ttol, width=640, height=480):
+    """Every indexed instance has the generator's GT pose, size and mask box (seed 0, default options)."""
     from yopo.data.synthetic import render_scene
 
-    prepare_nocs(dataset, split, synthetic_root, tmp_path / "idx", {"mug_convention": "nocs"}, progress=False)
-    ix = load_index(tmp_path / "idx")
     assert len(ix) > 0 and ix.num_instances > 0
     for r in ix:
         folder, frame = r.image_id.split("/")[-2:]
         scene = int(folder.split("_")[1]) - 1 if flavour == "real" else int(folder)
-        gt = {g.inst_id: g for g in render_scene(0, flavour, split, scene, int(frame)).instances}
+        gt = {g.inst_id: g for g in render_scene(0, flavour, split, scene, int(frame), width=width,
+                                                 height=height).instances}
         for k in range(len(r)):
             g = gt[int(r.instance_id[k])]
             assert g.class_id == r.class_id[k]
@@ -94,8 +91,60 @@ def test_synthetic_poses_recovered(synthetic_root, tmp_path, dataset, split, fla
             assert np.linalg.norm(r.t[k] - g.t) * 100 < ttol
             assert np.abs(r.size[k] - g.size).max() < 2e-3
             assert np.array_equal(r.box_direct[k], np.asarray(g.bbox)[[1, 0, 3, 2]].astype(float))
+            bp, bd = r.box_projected[k], r.box_direct[k]  # the mask lies inside the projected cuboid
+            assert (bp[:2] <= bd[:2] + 1.0).all() and (bp[2:] >= bd[2:] - 1.0).all()
             if split == "test":
                 assert bool(r.handle_visible[k]) == bool(g.handle_visible)
+
+
+SYNTHETIC_CASES = [  # (dataset, split, flavour, rot tol deg, t tol cm)
+    ("synthetic_real", "train", "real", 0.3, 0.2), ("synthetic_camera", "train", "camera", 0.3, 0.1),
+    ("synthetic_real", "test", "real", 1e-3, 1e-6), ("synthetic_camera", "test", "camera", 1e-3, 1e-6)]
+
+
+@pytest.mark.parametrize("dataset,split,flavour,rtol,ttol", SYNTHETIC_CASES)
+def test_synthetic_poses_recovered(synthetic_root, tmp_path, dataset, split, flavour, rtol, ttol):
+    prepare_nocs(dataset, split, synthetic_root, tmp_path / "idx", {"mug_convention": "nocs"}, progress=False)
+    assert_index_matches_render(load_index(tmp_path / "idx"), flavour, split, rtol, ttol)
+
+
+@pytest.fixture(scope="module")
+def synthetic_small_root(tmp_path_factory):
+    synthetic = pytest.importorskip("yopo.data.synthetic")
+    root = tmp_path_factory.mktemp("synth320")
+    for fl, sp, n in [("real", "train", 3), ("camera", "train", 3), ("real", "test", 2), ("camera", "test", 2)]:
+        synthetic.generate_dataset(root, fl, sp, n, seed=0, width=320, height=240)
+    return root
+
+
+@pytest.mark.parametrize("dataset,split,flavour,rtol,ttol", SYNTHETIC_CASES)
+def test_synthetic_poses_recovered_at_another_image_size(synthetic_small_root, tmp_path, dataset, split, flavour,
+                                                         rtol, ttol):
+    # The files carry no K: the reader must derive it from the image size as the generator rendered with it,
+    # or PnP / Umeyama / projected boxes use the 640 x 480 K on a 320 x 240 image.
+    from yopo.data.synthetic import flavour_intrinsics
+
+    prepare_nocs(dataset, split, synthetic_small_root, tmp_path / "idx", {"mug_convention": "nocs"}, progress=False)
+    ix = load_index(tmp_path / "idx")
+    for r in ix:
+        assert (r.width, r.height) == (320, 240)
+        assert np.array_equal(r.K, flavour_intrinsics(flavour, 320, 240))
+    assert_index_matches_render(ix, flavour, split, rtol, ttol, width=320, height=240)
+    # official data (always 640 x 480) keeps the dataset K exactly
+    src = nocs_source(dataset, split)
+    assert np.array_equal(src.intrinsics(640, 480), src.K)
+
+
+def test_spd_special_mug_shifts():
+    # SPD preprocess/shape_data.py, special_cases (mentian/object-deformnet): six CAMERA mugs re-centred by hand
+    assert MUG_SPECIAL_SHIFTS == {
+        "3a7439cfaa9af51faf1af397e14a566d": (0.115, 0.0, 0.0),
+        "5b0c679eb8a2156c4314179664d18101": (0.083, 0.0, -0.044),
+        "649a51c711dc7f3b32e150233fdd42e9": (0.0, 0.0, -0.017),
+        "bf2b5e941b43d030138af902bc222a59": (0.0534, 0.0, 0.0),
+        "ca198dc3f7dc0cacec6338171298c66b": (0.120, 0.0, 0.0),
+        "f42a9784d165ad2f5e723252788c3d6e": (0.117, 0.0, -0.026),
+    }
 
 
 def test_parallel_prepare_is_identical(tmp_path):

@@ -9,6 +9,9 @@ from __future__ import annotations
 
 import hashlib
 import math
+import os
+import subprocess
+import sys
 from pathlib import Path
 
 import cv2
@@ -193,6 +196,72 @@ def test_culling_does_not_change_a_scene():
     a = S.render_frame(layout, 1, K, 160, 120, options)
     b = S.render_frame(layout, 1, K, 160, 120, options, cull_backfaces=False)
     assert (a.mask != b.mask).mean() < 2e-3 and np.allclose(a.depth, b.depth, atol=1e-4)
+
+
+# ---------------------------------------------------------------------------- camera acceptance
+
+PARAMS_DEFAULTS = dict(frames_per_scene=2, models_per_class=16)  # params.yaml data.synthetic
+
+
+def failing_cameras(layout: S.SceneLayout, K: np.ndarray, W: int, H: int) -> list[int]:
+    """Frames whose camera breaks the views the generator promises: every object's bbox at least
+    0.1 m in front of the camera (clear of the 0.02 m near plane), every projected bbox under 90 %
+    of the image (SPD drops images with a box over 600 x 440 of 640 x 480), and the centre of at
+    least one NOCS-category object inside the image."""
+    bad = []
+    for f, (R, t) in enumerate(layout.cameras):
+        ok = False
+        for o in layout.objects:
+            corners = o.t_world + (o.R_world @ (0.5 * o.model.size[:, None] * S._BOX_SIGNS.T)).T
+            p = corners @ R.T + t
+            if (p[:, 2] <= 0.1).any():
+                break
+            uv = p[:, :2] / p[:, 2:3] * [K[0, 0], K[1, 1]]
+            if np.ptp(uv[:, 0]) >= 0.9 * W or np.ptp(uv[:, 1]) >= 0.9 * H:
+                break
+        else:
+            for o in layout.objects:
+                c = R @ o.t_world + t
+                u, v = c[0] / c[2] * K[0, 0] + K[0, 2], c[1] / c[2] * K[1, 1] + K[1, 2]
+                ok |= o.model.class_id > 0 and c[2] > 0 and 0 <= u < W and 0 <= v < H
+        if not ok:
+            bad.append(f)
+    return bad
+
+
+def test_every_camera_passes_the_acceptance_test_at_the_defaults():
+    # ~2 % of frames used to keep the last of 20 rejected cameras (cut-open objects, images SPD drops)
+    options = S.SceneOptions(**PARAMS_DEFAULTS)
+    bad = {}
+    for flavour, split, n_scenes in [("real", "train", 300), ("camera", "train", 20)]:
+        K = S.flavour_intrinsics(flavour)
+        pool = S.ModelPool(0, flavour, split, options.models_per_class)
+        for scene in range(n_scenes):
+            layout = S.sample_layout(S.scene_rng(0, flavour, split, scene), pool, options,
+                                     S._frames_per_scene(flavour, options), K, 640, 480)
+            frames = failing_cameras(layout, K, 640, 480)
+            if frames:
+                bad[(flavour, scene)] = frames
+    assert bad == {}
+
+
+def test_short_camera_distances_give_valid_views_or_name_the_setting():
+    from yopo.io import ConfigError
+
+    options = S.SceneOptions(**PARAMS_DEFAULTS, camera_distance=(0.1, 0.3))  # valid, but often unsatisfiable
+    K = S.flavour_intrinsics("real")
+    pool = S.ModelPool(0, "real", "train", options.models_per_class)
+    outcomes = []
+    for scene in range(12):
+        try:
+            layout = S.sample_layout(S.scene_rng(0, "real", "train", scene), pool, options, 2, K, 640, 480)
+        except ConfigError as exc:
+            assert "data.synthetic.camera_distance" in str(exc)
+            outcomes.append("error")
+            continue
+        assert failing_cameras(layout, K, 640, 480) == [], scene
+        outcomes.append("ok")
+    assert "ok" in outcomes  # not vacuous: some scenes do fit at these distances
 
 
 # ---------------------------------------------------------------------------- in-memory exactness
@@ -405,6 +474,41 @@ def test_deterministic_from_the_seed(tmp_path):
     fr = S.render_scene(9, "camera", "test", 0, 1, **SMALL)
     assert np.array_equal(cv2.imread(str(tmp_path / "a/CAMERA/val/00000/0001_color.png"))[..., ::-1], fr.color)
     assert a["images_written"] == 2
+
+
+def test_colour_noise_does_not_depend_on_earlier_renders():
+    # The noise window used to start within the current noise tile, which grows after any image over
+    # ~333K pixels: a fresh process is the only way to see a render as generate_dataset's first one.
+    code = ("import sys; from yopo.data import synthetic as S\n"
+            "a = S.render_scene(0, 'real', 'train', 1, 0, width=160, height=120).color\n"
+            "S.render_scene(0, 'real', 'train', 0, 0, width=800, height=600)\n"
+            "b = S.render_scene(0, 'real', 'train', 1, 0, width=160, height=120).color\n"
+            "assert a.any() and (a == b).all(), int((a != b).any(-1).sum())\n")
+    root = str(Path(__file__).resolve().parents[2])
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join([root, os.environ.get("PYTHONPATH", "")]),
+           "OMP_NUM_THREADS": "1"}
+    run = subprocess.run([sys.executable, "-c", code], cwd=root, env=env, capture_output=True, text=True)
+    assert run.returncode == 0, run.stderr[-2000:]
+
+
+def test_depth_noise_reaches_real_depth_files_only(tmp_path):
+    # documented behaviour (SceneOptions.depth_noise_mm): CAMERA depth is rendered, as in CAMERA25
+    for noise in (0.0, 5.0):
+        for flavour in ("real", "camera"):
+            S.generate_dataset(tmp_path / f"n{noise}", flavour, "train", 1, seed=2, depth_noise_mm=noise, **SMALL)
+    real = [cv2.imread(str(tmp_path / f"n{n}/Real/train/scene_1/0000_depth.png"), -1) for n in (0.0, 5.0)]
+    cam = [(tmp_path / f"n{n}/CAMERA/train/00000/0000_depth.png").read_bytes() for n in (0.0, 5.0)]
+    diff_mm = real[1].astype(float) - real[0].astype(float)
+    assert 3.0 < diff_mm[real[0] > 0].std() < 7.0
+    assert cam[0] == cam[1]
+
+
+def test_frames_per_scene_does_not_rewrite_camera_scenes(tmp_path):
+    # CAMERA folders hold 10 frames whatever frames_per_scene is, so their stamp must not depend on it
+    S.generate_dataset(tmp_path, "camera", "train", 3, seed=1, frames_per_scene=2, **SMALL)
+    before = _digest_tree(tmp_path)
+    again = S.generate_dataset(tmp_path, "camera", "train", 3, seed=1, frames_per_scene=5, **SMALL)
+    assert again["images_skipped"] == 3 and _digest_tree(tmp_path) == before
 
 
 def test_scene_frames_match_single_renders_and_empty_request(tmp_path):

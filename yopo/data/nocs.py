@@ -31,7 +31,10 @@ The preparation follows SPD (mentian/object-deformnet ``preprocess/pose_data.py`
 * metric size = s x 2 max|model points| per axis of the unit-diagonal model (z flipped for
   CAMERA models, mug-relabelled under ``spd``). We use the mesh vertices, SPD uses 1024
   farthest-point samples of the surface; the difference is sub-millimetre;
-* depth decoding is numpy-2 safe (channels cast to uint16 before ``256 * G + R``).
+* depth decoding is numpy-2 safe (channels cast to uint16 before ``256 * G + R``);
+* intrinsics: the REAL or CAMERA K, scaled to the colour image's size (:func:`scaled_intrinsics`;
+  the identity for the official 640 x 480 images, and right for a resized copy or for synthetic
+  data rendered at another size, since the layout stores no K).
 
 Choices where SPD is silent: training images get ``handle_visible = True`` (no source exists;
 SPD's training labels carry none), so a training mug is asymmetric; a missing per-image file
@@ -71,7 +74,7 @@ BROKEN_VAL_BOTTLE = "d3b53f56b4a7b3b3c9f016d57db96408"
 # SPD shape_data.py: hand-measured shifts (unit-diagonal model frame, z flipped) of six CAMERA mugs.
 MUG_SPECIAL_SHIFTS: dict[str, tuple[float, float, float]] = {
     "3a7439cfaa9af51faf1af397e14a566d": (0.115, 0.0, 0.0),
-    "5b0c679eb8a2156c4314179f2fe86a1a": (0.083, 0.0, -0.044),
+    "5b0c679eb8a2156c4314179664d18101": (0.083, 0.0, -0.044),
     "649a51c711dc7f3b32e150233fdd42e9": (0.0, 0.0, -0.017),
     "bf2b5e941b43d030138af902bc222a59": (0.0534, 0.0, 0.0),
     "ca198dc3f7dc0cacec6338171298c66b": (0.120, 0.0, 0.0),
@@ -95,7 +98,36 @@ class NocsSource:
 
     @property
     def K(self) -> np.ndarray:
+        """The dataset's intrinsics, which hold for its native 640 x 480 images."""
         return intrinsics_matrix(*(REAL_INTRINSICS if self.flavour == "real" else CAMERA_INTRINSICS))
+
+    def intrinsics(self, width: int, height: int) -> np.ndarray:
+        """K of a ``width`` x ``height`` image of this dataset (:func:`scaled_intrinsics` of :attr:`K`).
+
+        The layout stores no intrinsics, so the image size is the only record of a resized copy
+        (or of synthetic data rendered at another size); official images are all 640 x 480, for
+        which this is :attr:`K` exactly.
+        """
+        return scaled_intrinsics(REAL_INTRINSICS if self.flavour == "real" else CAMERA_INTRINSICS, width, height)
+
+
+NOCS_IMAGE_SIZE = (640, 480)  # (width, height) of every official CAMERA25 / REAL275 image
+
+
+def scaled_intrinsics(params: tuple[float, float, float, float], width: int, height: int) -> np.ndarray:
+    """K of a ``width`` x ``height`` image showing the same view as a 640 x 480 image with ``params``
+    = (fx, fy, cx, cy).
+
+    The image is stretched by (sx, sy) = (width / 640, height / 480) about the pixel *edges*: with
+    pixel centres at integer coordinates, the continuous point x maps to sx (x + 0.5) - 0.5, so
+    cx' = sx (cx + 0.5) - 0.5 and fx' = sx fx (likewise in y). At 640 x 480 this is the identity,
+    bit for bit (adding and removing 0.5 is exact for the NOCS principal points). The synthetic
+    generator renders with this K (``yopo.data.synthetic.flavour_intrinsics``), so its files at any
+    size read back with the K they were rendered with.
+    """
+    fx, fy, cx, cy = params
+    sx, sy = width / float(NOCS_IMAGE_SIZE[0]), height / float(NOCS_IMAGE_SIZE[1])
+    return intrinsics_matrix(fx * sx, fy * sy, sx * (cx + 0.5) - 0.5, sy * (cy + 0.5) - 0.5)
 
 
 def nocs_source(dataset: str, split: str) -> NocsSource:
@@ -473,7 +505,9 @@ def process_frame(frame: str, root: Path, source: NocsSource, prep: dict[str, An
         if any(k["model_id"] == BROKEN_VAL_BOTTLE for k in kept):
             return {"status": "broken_val_bottle_mesh", "frame": frame, "counts": counts, "notes": notes}
 
-    K = source.K
+    # The size of the colour image decides K, for PnP, the Umeyama back-projection, the projected box and the
+    # index alike (the dataset K alone would mislabel a resized copy or a smaller synthetic render).
+    K = source.intrinsics(width, height)
     if source.pose_from == "pickle":
         pkl_path = _results_pickle(root, source, frame)
         poses = _test_poses(pkl_path, kept, notes)

@@ -72,9 +72,10 @@ from typing import Any, Callable, Mapping, Sequence
 import cv2
 import numpy as np
 
-from ..categories import CAMERA_INTRINSICS, NOCS, NOCS_SYNSETS, REAL_INTRINSICS, intrinsics_matrix
+from ..categories import CAMERA_INTRINSICS, NOCS, NOCS_SYNSETS, REAL_INTRINSICS
 from ..geometry.axis_rotations import rot_x, rot_y, rot_z
 from ..io import ConfigError, atomic_write, clean_stale_temps, make_temp_dir, write_json_atomic, write_text_atomic
+from .nocs import scaled_intrinsics
 
 FLAVOURS = ("real", "camera")
 SPLITS = ("train", "test")
@@ -88,7 +89,9 @@ _GTS_ROOT = {("real", "test"): "gts/real_test", ("camera", "test"): "gts/val"}
 _NOCS_RESULTS_ROOT = {("real", "test"): "results/nocs_results/real_test",
                       ("camera", "test"): "results/nocs_results/val"}
 
-# CAMERA folders always hold 10 frames: SPD/NOCS list CAMERA images as 10 x number of folders.
+# Frames per CAMERA folder, as in CAMERA25 (SPD/NOCS list CAMERA images as 10 x number of folders and
+# skip the files that are missing). The last folder holds fewer when the image count is not a multiple
+# of 10; its frames are the first ones of the full 10-frame scene.
 CAMERA_FRAMES_PER_FOLDER = 10
 
 # Distractor kinds (class 0) and the CAMERA distractor synsets they are filed under
@@ -100,8 +103,9 @@ PART_BODY, PART_HANDLE, PART_ACCENT, PART_DARK, PART_LABEL = 0, 1, 2, 3, 4
 
 _FLAVOUR_ID = {"real": 1, "camera": 2}
 _SPLIT_ID = {"train": 1, "test": 2}
-# Offset of the test-split model indices so REAL train and test model names never collide
-# (the official REAL train and test objects are different physical objects).
+# Offset of the test-split model indices so that REAL train and test model names differ (the official
+# REAL train and test objects are different physical objects). This holds while models_per_class <= 1000;
+# beyond that names can repeat across splits, which is harmless as each split has its own obj_models folder.
 _TEST_MODEL_INDEX_OFFSET = 1000
 
 
@@ -115,8 +119,9 @@ class SceneOptions:
     Attributes:
         min_objects, max_objects: number of NOCS-category objects per scene (inclusive).
         max_distractors: up to this many class-0 distractor objects per scene.
-        frames_per_scene: views of one arrangement in a REAL-like scene folder
-            (CAMERA-like folders always hold 10).
+        frames_per_scene: views of one arrangement in a REAL-like scene folder (no effect on the
+            CAMERA flavour, whose folders hold ``CAMERA_FRAMES_PER_FOLDER`` = 10 frames, the last
+            folder fewer when the image count is not a multiple of 10).
         models_per_class: size of the model pool per category and split.
         camera_distance: (min, max) metres from the camera to the look-at point on the table.
         camera_elevation_deg: (min, max) angle of the viewing ray above the table plane.
@@ -124,7 +129,10 @@ class SceneOptions:
         handle_hidden_prob: probability that a mug is turned with its handle away from the camera.
         handle_visible_min_fraction: a mug's handle counts as visible when at least this
             fraction of its unoccluded silhouette is visible in the frame.
-        depth_noise_mm: std of Gaussian noise added to the stored depth (0: exact).
+        depth_noise_mm: std (mm) of Gaussian noise added to the REAL-flavour ``_depth.png`` (0: exact).
+            CAMERA-flavour depth files stay exact whatever the value: they store the rendered
+            foreground depth, as CAMERA25 (rendered, not measured by a sensor) does. In memory the
+            noise goes into ``RenderedFrame.depth`` of both flavours, never into ``depth_foreground``.
         color_noise_max: maximum std of Gaussian pixel noise in the colour image (8-bit units).
         png_compression: cv2 PNG compression level 0-9 (1 is fast, files slightly larger).
     """
@@ -569,6 +577,10 @@ class SceneLayout:
 _BOX_SIGNS = np.array([[sx, sy, sz] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)], dtype=np.float64)
 _MIN_OBJECT_DEPTH = 0.1  # metres: every object corner stays this far in front of the camera
 _MAX_BOX_FRACTION = 0.9  # projected cuboid box below 90 % of the image (SPD's 600 x 440 px rejection)
+# Camera draws per frame before giving up. Nearly all frames pass within the first 20 (the distance grows
+# 5 % per draw); the rest keep drawing from the same generator, so a scene whose frames all passed within
+# 20 draws is drawn exactly as when 20 was the limit, and only settings with no acceptable view get the error.
+_CAMERA_ATTEMPTS = 1000
 
 
 def look_at(eye: np.ndarray, target: np.ndarray, roll: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
@@ -585,7 +597,14 @@ def look_at(eye: np.ndarray, target: np.ndarray, roll: float = 0.0) -> tuple[np.
 
 def sample_layout(rng: np.random.Generator, pool: ModelPool, options: SceneOptions, num_frames: int,
                   K: np.ndarray, width: int, height: int) -> SceneLayout:
-    """Draw an arrangement (objects, distractors, table, lighting) and ``num_frames`` camera poses."""
+    """Draw an arrangement (objects, distractors, table, lighting) and ``num_frames`` camera poses.
+
+    Every camera keeps each object's bbox at least ``_MIN_OBJECT_DEPTH`` in front of it (so no
+    triangle meets the rasteriser's near plane), each projected bbox under ``_MAX_BOX_FRACTION`` of
+    the image, and the centre of at least one NOCS-category object in view. Raises
+    :class:`~yopo.io.ConfigError` naming the ``data.synthetic`` camera settings when no camera of
+    ``_CAMERA_ATTEMPTS`` draws meets that.
+    """
     d0 = float(np.exp(rng.uniform(np.log(options.camera_distance[0]), np.log(options.camera_distance[1]))))
     # Objects are spread over a disc that roughly fills the view at the scene's base distance.
     half_fov = math.atan(0.5 * width / K[0, 0])
@@ -643,8 +662,8 @@ def sample_layout(rng: np.random.Generator, pool: ModelPool, options: SceneOptio
         hi_e = min(hi_e, lo_e + math.radians(15.0))
         sweep = min(sweep, math.radians(15.0))
     corners = [o.t_world + (o.R_world @ (0.5 * o.model.size[:, None] * _BOX_SIGNS.T)).T for o in objects]
-    for _ in range(num_frames):
-        for attempt in range(20):
+    for frame in range(num_frames):
+        for attempt in range(_CAMERA_ATTEMPTS):
             d = float(np.clip(d0 * _u(rng, 0.85, 1.15) * (1.0 + 0.05 * attempt), *options.camera_distance))
             az = azimuth0 + _u(rng, -sweep, sweep)
             el = _u(rng, lo_e, hi_e)
@@ -665,6 +684,16 @@ def sample_layout(rng: np.random.Generator, pool: ModelPool, options: SceneOptio
                        & (uv[:, 1] < height)).any()
             if z_ok and in_view:
                 break
+        else:  # a rejected camera would clip objects at the near plane or lose the image in SPD's filter
+            raise ConfigError(
+                f"data.synthetic.camera_distance {list(options.camera_distance)} (with camera_elevation_deg "
+                f"{list(options.camera_elevation_deg)}, azimuth_sweep_deg {options.azimuth_sweep_deg}): none of "
+                f"{_CAMERA_ATTEMPTS} camera draws for frame {frame} of a scene with {len(objects)} objects "
+                f"({', '.join(o.model.class_name for o in objects)}) keeps every object at least "
+                f"{_MIN_OBJECT_DEPTH} m in front of the camera with its projected box under "
+                f"{round(100 * _MAX_BOX_FRACTION)} % of the {width}x{height} image and a NOCS object's centre "
+                "in view; allow larger distances (raise data.synthetic.camera_distance: its maximum bounds how far "
+                "a camera may back off from large objects)")
         cameras.append((R_cw, t_cw))
 
     wall_normal = view_dir0
@@ -833,8 +862,10 @@ class RenderedFrame:
     ``color`` RGB uint8 (H, W, 3); ``mask`` uint8 (H, W) instance ids, 255 background;
     ``coord`` float32 (H, W, 3) NOCS coordinates c = x_obj / s + 0.5 of NOCS-class objects
     (0 elsewhere, i.e. already z-flipped back); ``depth`` float32 metres of everything
-    visible (objects, table, wall); ``depth_foreground`` the same restricted to objects
-    (0 elsewhere); ``K`` the 3x3 intrinsics.
+    visible (objects, table, wall), with ``depth_noise_mm`` noise when rendered through
+    :func:`render_scene` or :func:`generate_dataset` (what REAL depth files store);
+    ``depth_foreground`` the exact depth restricted to objects, 0 elsewhere (what CAMERA depth
+    files store); ``K`` the 3x3 intrinsics.
     """
 
     color: np.ndarray
@@ -851,14 +882,23 @@ class RenderedFrame:
 
 
 _NOISE_TILE: np.ndarray | None = None
+_NOISE_TILE_MIN = 2_000_000
 
 
 def _noise(rng: np.random.Generator, n: int) -> np.ndarray:
-    """``n`` standard-normal float32 values: a random window of a fixed tile (fast and seed-determined)."""
+    """``n`` standard-normal float32 values: a random window of a fixed tile (fast and seed-determined).
+
+    The window starts in [0, span - n) with span = max(2n, 2M), a range that depends on ``n`` only:
+    drawing it from the current tile's length made an image depend on the largest image the process
+    had rendered before. The tile grows to the largest span needed; its values do not depend on its
+    length (``standard_normal`` of one seed yields the same prefix at any length), so every image
+    keeps the bytes it had when rendered first in a fresh process.
+    """
     global _NOISE_TILE
-    if _NOISE_TILE is None or len(_NOISE_TILE) < 2 * n:
-        _NOISE_TILE = np.random.default_rng(12345).standard_normal(max(2 * n, 2_000_000), dtype=np.float32)
-    start = int(rng.integers(0, len(_NOISE_TILE) - n))
+    span = max(2 * n, _NOISE_TILE_MIN)
+    if _NOISE_TILE is None or len(_NOISE_TILE) < span:
+        _NOISE_TILE = np.random.default_rng(12345).standard_normal(span, dtype=np.float32)
+    start = int(rng.integers(0, span - n))
     return _NOISE_TILE[start:start + n]
 
 
@@ -1057,11 +1097,13 @@ def render_frame(layout: SceneLayout, frame: int, K: np.ndarray, width: int, hei
 
 
 def flavour_intrinsics(flavour: str, width: int = 640, height: int = 480) -> np.ndarray:
-    """K of a flavour (REAL or CAMERA intrinsics), scaled if the image is not 640x480."""
+    """K of a flavour (REAL or CAMERA intrinsics), scaled if the image is not 640x480.
+
+    The files record no K, so this is the reader's rule (``yopo.data.nocs.scaled_intrinsics``, which
+    derives K from the image size): what is rendered at any size reads back with the same K.
+    """
     _check_flavour(flavour)
-    fx, fy, cx, cy = REAL_INTRINSICS if flavour == "real" else CAMERA_INTRINSICS
-    sx, sy = width / 640.0, height / 480.0
-    return intrinsics_matrix(fx * sx, fy * sy, sx * (cx + 0.5) - 0.5, sy * (cy + 0.5) - 0.5)
+    return scaled_intrinsics(REAL_INTRINSICS if flavour == "real" else CAMERA_INTRINSICS, width, height)
 
 
 def _check_flavour(flavour: str) -> None:
@@ -1330,6 +1372,8 @@ def plan_scenes(flavour: str, num_images: int, options: SceneOptions) -> list[_P
 
 def _stamp(flavour: str, split: str, seed: int, width: int, height: int, options: SceneOptions, plan: _Plan) -> dict:
     opts = {k: (list(v) if isinstance(v, tuple) else v) for k, v in options.__dict__.items()}
+    if flavour == "camera":  # no effect on CAMERA files: changing it must not re-render identical scenes
+        del opts["frames_per_scene"]
     return {"generator": "yopo.data.synthetic/1", "flavour": flavour, "split": split, "seed": int(seed),
             "width": int(width), "height": int(height), "scene": plan.index, "frames": plan.frames, "options": opts}
 
