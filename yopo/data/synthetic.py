@@ -1374,7 +1374,9 @@ def _stamp(flavour: str, split: str, seed: int, width: int, height: int, options
     opts = {k: (list(v) if isinstance(v, tuple) else v) for k, v in options.__dict__.items()}
     if flavour == "camera":  # no effect on CAMERA files: changing it must not re-render identical scenes
         del opts["frames_per_scene"]
-    return {"generator": "yopo.data.synthetic/1", "flavour": flavour, "split": split, "seed": int(seed),
+    # /2: a camera that fails the acceptance test is redrawn (/1 kept the last of 20), which changes
+    # a few scenes of the same seed, so a tree written by /1 is rendered again rather than mixed
+    return {"generator": "yopo.data.synthetic/2", "flavour": flavour, "split": split, "seed": int(seed),
             "width": int(width), "height": int(height), "scene": plan.index, "frames": plan.frames, "options": opts}
 
 
