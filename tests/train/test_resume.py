@@ -17,7 +17,7 @@ from yopo.io import safe_torch_load
 from yopo.train import checkpoint as ckpt_mod
 from yopo.train.checkpoint import CheckpointError, last_checkpoint, load_checkpoint
 
-from .toy import killed_writer_temp, live_writer_temp, make_trainer, toy_settings
+from .toy import ToyStep, flat_params, killed_writer_temp, live_writer_temp, make_trainer, toy_settings
 
 TOY = Path(__file__).with_name("toy.py")
 ENV = {**os.environ, "OMP_NUM_THREADS": "1", "PYTHONPATH": str(TOY.parents[2])}
@@ -50,18 +50,30 @@ def test_sigkill_at_random_step_then_resume_is_bitwise_equal(tmp_path, workers):
 
 
 def test_in_process_resume_and_checkpoint_content(tmp_path):
+    class Interrupted(Exception):
+        pass
+
+    class StopAfterEpochOne(ToyStep):
+        def __call__(self, model, batch):
+            if self.calls == 12:  # 6 steps x 2 micro-batches: the first call of epoch 2
+                raise Interrupted
+            return super().__call__(model, batch)
+
     s = toy_settings(epochs=2, checkpoint_every_steps=3)
     ref = make_trainer(tmp_path / "ref", s)
     ref.fit()
-    # stop a second run after 4 of 12 steps by a budget-free trick: train 1 epoch of a 2-epoch run
-    part = make_trainer(tmp_path / "run", s)
-    part.s.epochs = 1  # the plan is the same; only the loop ends early
-    part.fit()
+    with pytest.raises(Interrupted):
+        make_trainer(tmp_path / "run", s, step_fn=StopAfterEpochOne()).fit()
     ck = load_checkpoint(last_checkpoint(tmp_path / "run"))
     assert set(ck) >= {"model", "optimizer", "scheduler", "scaler", "rng", "progress", "batch", "settings"}
     assert ck["progress"]["global_step"] == 6 and ck["progress"]["epoch"] == 1
     assert {"python", "numpy", "torch", "cuda"} <= set(ck["rng"][0])
     safe_torch_load(last_checkpoint(tmp_path / "run"))  # only tensors and builtins: weights_only works
+    # resumed from that epoch-end checkpoint, the run ends where the uninterrupted one did, bitwise
+    resumed = make_trainer(tmp_path / "run", s)
+    resumed.load(last_checkpoint(tmp_path / "run"))
+    assert resumed.fit().global_step == ref.global_step == 12
+    assert torch.equal(flat_params(resumed.raw_model), flat_params(ref.raw_model))
 
 
 def test_resume_refuses_other_global_batch(tmp_path):
