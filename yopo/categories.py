@@ -101,3 +101,22 @@ NOCS_IMAGE_SIZE = (640, 480)  # (width, height)
 def intrinsics_matrix(fx: float, fy: float, cx: float, cy: float) -> np.ndarray:
     """3x3 pinhole matrix K (OpenCV convention) from its four parameters."""
     return np.array([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]], dtype=np.float64)
+
+
+NOCS_IMAGE_SIZE = (640, 480)  # (width, height) of every official CAMERA25 / REAL275 image
+
+
+def scaled_intrinsics(params: tuple[float, float, float, float], width: int, height: int) -> np.ndarray:
+    """K of a ``width`` x ``height`` image showing the same view as a 640 x 480 image with ``params``
+    = (fx, fy, cx, cy).
+
+    The image is stretched by (sx, sy) = (width / 640, height / 480) about the pixel *edges*: with
+    pixel centres at integer coordinates, the continuous point x maps to sx (x + 0.5) - 0.5, so
+    cx' = sx (cx + 0.5) - 0.5 and fx' = sx fx (likewise in y). At 640 x 480 this is the identity,
+    bit for bit (adding and removing 0.5 is exact for the NOCS principal points). The synthetic
+    generator renders with this K (``yopo.data.synthetic.flavour_intrinsics``), so its files at any
+    size read back with the K they were rendered with.
+    """
+    fx, fy, cx, cy = params
+    sx, sy = width / float(NOCS_IMAGE_SIZE[0]), height / float(NOCS_IMAGE_SIZE[1])
+    return intrinsics_matrix(fx * sx, fy * sy, sx * (cx + 0.5) - 0.5, sy * (cy + 0.5) - 0.5)

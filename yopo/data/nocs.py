@@ -60,7 +60,7 @@ from typing import Any, Iterable
 import cv2
 import numpy as np
 
-from ..categories import CAMERA_INTRINSICS, NOCS, NOCS_SYNSETS, REAL_INTRINSICS, intrinsics_matrix
+from ..categories import CAMERA_INTRINSICS, NOCS, NOCS_SYNSETS, REAL_INTRINSICS, intrinsics_matrix, scaled_intrinsics
 from ..geometry.cuboids import projected_box
 from ..io import DataError, safe_load_pickle
 from .index import IndexBuilder, check_pose
@@ -109,25 +109,6 @@ class NocsSource:
         which this is :attr:`K` exactly.
         """
         return scaled_intrinsics(REAL_INTRINSICS if self.flavour == "real" else CAMERA_INTRINSICS, width, height)
-
-
-NOCS_IMAGE_SIZE = (640, 480)  # (width, height) of every official CAMERA25 / REAL275 image
-
-
-def scaled_intrinsics(params: tuple[float, float, float, float], width: int, height: int) -> np.ndarray:
-    """K of a ``width`` x ``height`` image showing the same view as a 640 x 480 image with ``params``
-    = (fx, fy, cx, cy).
-
-    The image is stretched by (sx, sy) = (width / 640, height / 480) about the pixel *edges*: with
-    pixel centres at integer coordinates, the continuous point x maps to sx (x + 0.5) - 0.5, so
-    cx' = sx (cx + 0.5) - 0.5 and fx' = sx fx (likewise in y). At 640 x 480 this is the identity,
-    bit for bit (adding and removing 0.5 is exact for the NOCS principal points). The synthetic
-    generator renders with this K (``yopo.data.synthetic.flavour_intrinsics``), so its files at any
-    size read back with the K they were rendered with.
-    """
-    fx, fy, cx, cy = params
-    sx, sy = width / float(NOCS_IMAGE_SIZE[0]), height / float(NOCS_IMAGE_SIZE[1])
-    return intrinsics_matrix(fx * sx, fy * sy, sx * (cx + 0.5) - 0.5, sy * (cy + 0.5) - 0.5)
 
 
 def nocs_source(dataset: str, split: str) -> NocsSource:
