@@ -159,6 +159,16 @@ def test_long_names_fit_the_file_system_limit(tmp_path):
     assert target.read_bytes() == b"ok"
 
 
+def test_long_non_ascii_names_fit_the_byte_limit(tmp_path):
+    # 80 CJK characters are 240 bytes: a legal name, but the temporary used to cut by characters
+    target = tmp_path / ("\u4e2d" * 80 + ".json")
+    yio.write_json_atomic(target, {"a": 1})
+    assert yio.read_json(target) == {"a": 1} and _no_temps(tmp_path)
+    with yio.atomic_path(tmp_path / ("\u00e9" * 120 + ".png")) as tmp:
+        assert len(os.fsencode(tmp.name)) <= 255
+        tmp.write_bytes(b"x")
+
+
 def test_atomic_path_for_writers_taking_a_name(tmp_path):
     cv2 = pytest.importorskip("cv2")
     target = tmp_path / "img.png"
@@ -190,6 +200,40 @@ def test_atomic_directory_all_or_nothing(tmp_path):
         (tmp / "c.txt").write_text("3")
     assert sorted(p.name for p in out.iterdir()) == ["c.txt"]
     assert sorted(p.name for p in tmp_path.iterdir()) == ["prepared"]
+
+
+def test_atomic_directory_puts_the_old_output_back_when_the_new_one_cannot_be_placed(tmp_path, monkeypatch):
+    # the old folder is moved aside before the new one is renamed in: if that rename fails (another
+    # writer re-created the folder, a signal), the old output must not stay under a temporary name
+    out = tmp_path / "index"
+    out.mkdir()
+    (out / "meta.json").write_text("old, complete")
+    real_replace, calls = os.replace, []
+
+    def flaky(src, dst):
+        calls.append(dst)
+        if len(calls) == 2:  # tmp -> out
+            raise OSError(errno.ENOTEMPTY, "Directory not empty")
+        return real_replace(src, dst)
+
+    monkeypatch.setattr(os, "replace", flaky)
+    with pytest.raises(OSError, match="not empty"):
+        with yio.atomic_directory(out) as tmp:
+            (tmp / "meta.json").write_text("new")
+    monkeypatch.undo()
+    assert (out / "meta.json").read_text() == "old, complete"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["index"]
+
+
+def test_atomic_directory_leaves_the_process_umask_alone(tmp_path, monkeypatch):
+    # reading the umask means setting it: another thread's file made meanwhile gets the wrong mode
+    calls = []
+    real_umask = os.umask
+    monkeypatch.setattr(os, "umask", lambda m: calls.append(m) or real_umask(m))
+    with yio.atomic_directory(tmp_path / "out") as tmp:
+        (tmp / "a").write_text("1")
+    assert calls == []
+    assert (tmp_path / "out").stat().st_mode & 0o777 == 0o777 & ~yio._UMASK
 
 
 def test_copy_file_atomic(tmp_path):
@@ -237,6 +281,31 @@ def test_read_json_errors_name_the_file(tmp_path, content, expect):
     assert str(p) in str(info.value)
 
 
+@pytest.mark.parametrize("text, expect", [
+    ('{"score": NaN}', "NaN is not valid JSON"), ('{"t": [1, Infinity]}', "Infinity is not valid JSON"),
+    ('{"t": -Infinity}', "-Infinity is not valid JSON"),
+    ('{"num_images": 10, "meta": {"num_images": 3}, "num_images": 3}', "duplicate key 'num_images'"),
+])
+def test_read_json_is_as_strict_as_the_writer(tmp_path, text, expect):
+    # write_json_atomic refuses NaN, so reading one back means the file was not ours; a repeated
+    # key keeps the last value silently
+    p = tmp_path / "metrics.json"
+    p.write_text(text)
+    with pytest.raises(DataError, match=expect) as info:
+        yio.read_json(p)
+    assert str(info.value).startswith(f"{p}: ")
+    nested = tmp_path / "n.json"
+    nested.write_text('{"a": {"b": 1, "c": [{"d": 1}]}, "b": 1}')  # the same key in different objects is fine
+    assert yio.read_json(nested) == {"a": {"b": 1, "c": [{"d": 1}]}, "b": 1}
+
+
+def test_read_json_through_a_file_is_a_data_error(tmp_path):
+    afile = tmp_path / "afile"
+    afile.write_text("x")
+    with pytest.raises(DataError, match="afile/meta.json: cannot be read"):
+        yio.read_json(afile / "meta.json")
+
+
 # --------------------------------------------------------------------------- checksums
 
 
@@ -259,6 +328,23 @@ def test_checksum_streams_and_names_mismatch(tmp_path):
         yio.verify_checksum(p, "xyz")
     with pytest.raises(DataError, match="file not found"):
         yio.file_digest(tmp_path / "missing")
+
+
+def test_checksum_bad_expectations_are_config_errors_not_corrupt_files(tmp_path):
+    import hashlib
+
+    p = tmp_path / "archive.zip"
+    p.write_bytes(b"data")
+    good = hashlib.sha256(b"data").hexdigest()
+    # one digit missing in the expected value: a typo to fix, not "delete the file and download again"
+    with pytest.raises(yio.ConfigError, match="has 63 hex digits, a sha256 digest has 64"):
+        yio.verify_checksum(p, "sha256:" + good[:-1])
+    for expected in ("sha3:" + "0" * 64, "blake2:abcd"):
+        with pytest.raises(yio.ConfigError, match="unsupported hash algorithm"):
+            yio.verify_checksum(p, expected)
+    with pytest.raises(DataError, match="is a folder"):
+        yio.file_digest(tmp_path)
+    assert yio.verify_checksum(p, "sha256:" + good) == good
 
 
 def test_checksum_memory_does_not_grow_with_file_size(tmp_path):
@@ -340,6 +426,19 @@ def test_pickle_refusals_name_file_and_global(tmp_path):
     p = tmp_path / "persistent.pkl"
     p.write_bytes(b"\x80\x02X\x03\x00\x00\x00pidQ.")
     with pytest.raises(UnsafeFileError, match="persistent reference"):
+        yio.safe_load_pickle(p)
+
+
+@pytest.mark.parametrize("protocol", [0, 2])
+def test_empty_arrays_of_old_protocols_load(tmp_path, protocol):
+    # protocols 0-2 write an empty array's data as bytes(): an image without predictions
+    obj = {"pred_scores": np.zeros(0, np.float32), "pred_RTs": np.zeros((0, 4, 4))}
+    p = tmp_path / "r.pkl"
+    p.write_bytes(pickle.dumps(obj, protocol=protocol))
+    assert b"bytes" in p.read_bytes()
+    assert _equal(yio.safe_load_pickle(p), obj)
+    p.write_bytes(b"\x80\x02c__builtin__\nbytes\nJ\x00\xca\x9a;\x85R.")  # bytes(10**9)
+    with pytest.raises(DataError, match=r"bytes\(<int>\) is not allowed"):
         yio.safe_load_pickle(p)
 
 

@@ -84,13 +84,24 @@ def _umask() -> int:
     return mask
 
 
-_DEFAULT_FILE_MODE = 0o666 & ~_umask()
+# Read once at import: os.umask can only be read by setting it, which would briefly give files
+# that other threads create meanwhile the wrong mode.
+_UMASK = _umask()
+_DEFAULT_FILE_MODE = 0o666 & ~_UMASK
+_DEFAULT_DIR_MODE = 0o777 & ~_UMASK
 
 
 def _temp_prefix(name: str, suffix: str) -> str:
-    # mkstemp adds 8 random characters; keep the whole name within the file-system limit.
-    room = _MAX_NAME - len(TEMP_MARKER) - len(suffix) - 8 - len(_HOST_TAG) - 12 - 3
-    return f".{name[:max(room, 1)]}.{_HOST_TAG}{os.getpid()}."
+    # mkstemp adds 8 random characters; keep the whole name within the file-system limit, which
+    # counts bytes (a CJK character is 3), so cut the name on a character boundary by its bytes.
+    room = max(_MAX_NAME - len(TEMP_MARKER) - len(os.fsencode(suffix)) - 8 - len(_HOST_TAG) - 12 - 3, 1)
+    used = 0
+    for end, char in enumerate(name):
+        used += len(os.fsencode(char))
+        if used > room:
+            name = name[:end]
+            break
+    return f".{name}.{_HOST_TAG}{os.getpid()}."
 
 
 def is_temp_name(name: str) -> bool:
@@ -244,15 +255,16 @@ def atomic_directory(path: str | os.PathLike) -> Iterator[Path]:
 
     For stages whose output is a folder (Snakemake ``directory()``): the folder
     appears complete or not at all. An existing ``path`` is moved aside first
-    and deleted only after the new one is in place.
+    and deleted only after the new one is in place; if the new one cannot be put
+    in place, the old one is moved back.
     """
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=_temp_prefix(path.name, ""), suffix=TEMP_MARKER, dir=path.parent))
+    old: Path | None = None
     try:
         yield tmp
-        os.chmod(tmp, 0o777 & ~_umask())
-        old: Path | None = None
+        os.chmod(tmp, _DEFAULT_DIR_MODE)
         if path.exists() or path.is_symlink():
             old = Path(tempfile.mkdtemp(prefix=_temp_prefix(path.name + ".old", ""), suffix=TEMP_MARKER, dir=path.parent))
             os.rmdir(old)
@@ -263,6 +275,11 @@ def atomic_directory(path: str | os.PathLike) -> Iterator[Path]:
             _remove_tree(old)
     except BaseException as exc:
         _remove_tree(tmp)
+        if old is not None and (old.exists() or old.is_symlink()) and not (path.exists() or path.is_symlink()):
+            # the previous output was moved aside but the new one is not in place: put it back, or
+            # it would sit under a temporary name that clean_stale_temps later deletes
+            with contextlib.suppress(OSError):
+                os.replace(old, path)
         _raise_if_disk_full(path, exc)
         raise
 
@@ -455,11 +472,28 @@ def write_json_atomic(path: str | os.PathLike, obj: Any, indent: int | None = 2)
 
 
 def read_json(path: str | os.PathLike) -> Any:
-    """Read a JSON file; a missing, unreadable or malformed file raises :class:`DataError` naming it."""
+    """Read a JSON file; a missing, unreadable or malformed file raises :class:`DataError` naming it.
+
+    Strict JSON, the counterpart of :func:`write_json_atomic`: ``NaN`` / ``Infinity`` (which
+    Python's json module reads by default but the writer refuses) and a key repeated in one
+    object (json keeps the last silently) are errors naming the file and the key.
+    """
     path = Path(path)
+
+    def refuse_constant(name: str) -> Any:
+        raise DataError(f"{path}: {name} is not valid JSON (NaN and infinity are not JSON numbers)")
+
+    def unique_keys(pairs: list[tuple[str, Any]]) -> dict[str, Any]:
+        out: dict[str, Any] = {}
+        for key, value in pairs:
+            if key in out:
+                raise DataError(f"{path}: duplicate key {key!r} in a JSON object (which value is meant?)")
+            out[key] = value
+        return out
+
     try:
         with open(path, encoding="utf-8") as fh:
-            return json.load(fh)
+            return json.load(fh, parse_constant=refuse_constant, object_pairs_hook=unique_keys)
     except FileNotFoundError:
         raise DataError(f"{path}: file not found") from None
     except IsADirectoryError:
@@ -470,6 +504,8 @@ def read_json(path: str | os.PathLike) -> Any:
         raise DataError(f"{path}: not UTF-8 text ({exc.reason} at byte {exc.start})") from None
     except json.JSONDecodeError as exc:
         raise DataError(f"{path}: not valid JSON ({exc})") from None
+    except OSError as exc:  # e.g. NotADirectoryError: a file used as a folder in the path
+        raise DataError(f"{path}: cannot be read ({exc.strerror or exc})") from None
 
 
 # --------------------------------------------------------------------------- checksums
@@ -481,13 +517,21 @@ _DIGEST_BY_LENGTH = {32: "md5", 40: "sha1", 64: "sha256", 128: "sha512"}
 def file_digest(path: str | os.PathLike, algorithm: str = "sha256", chunk_size: int = _CHUNK) -> str:
     """Hex digest of a file, read in chunks (constant memory for any file size)."""
     path = Path(path)
-    h = hashlib.new(algorithm)
+    try:
+        h = hashlib.new(algorithm)
+    except (ValueError, TypeError):
+        raise ConfigError(f"{path}: unsupported hash algorithm {algorithm!r} (md5, sha1, sha256, sha512, ...)") \
+            from None
     try:
         with open(path, "rb") as fh:
             while chunk := fh.read(chunk_size):
                 h.update(chunk)
     except FileNotFoundError:
         raise DataError(f"{path}: file not found") from None
+    except IsADirectoryError:
+        raise DataError(f"{path}: is a folder, expected a file to checksum") from None
+    except PermissionError:
+        raise DataError(f"{path}: permission denied") from None
     return h.hexdigest()
 
 
@@ -505,6 +549,13 @@ def verify_checksum(path: str | os.PathLike, expected: str, algorithm: str | Non
     algorithm = algorithm or _DIGEST_BY_LENGTH.get(len(exp))
     if algorithm is None or not re.fullmatch(r"[0-9a-f]+", exp):
         raise ConfigError(f"{path}: expected checksum {expected!r} is not a md5/sha1/sha256/sha512 hex digest")
+    try:
+        digits = hashlib.new(algorithm).digest_size * 2
+    except (ValueError, TypeError):
+        raise ConfigError(f"{path}: expected checksum {expected!r}: unsupported hash algorithm {algorithm!r}") from None
+    if len(exp) != digits:  # a typo in the expected value, not a corrupt file: do not ask to delete it
+        raise ConfigError(f"{path}: expected checksum {expected!r} has {len(exp)} hex digits, "
+                          f"a {algorithm} digest has {digits}")
     actual = file_digest(path, algorithm)
     if actual != exp:
         raise DataError(
@@ -515,6 +566,14 @@ def verify_checksum(path: str | os.PathLike, expected: str, algorithm: str | Non
 
 
 # --------------------------------------------------------------------------- restricted unpickling
+#
+# Refusing globals is not enough: numpy's pickle hooks trust the file. ``ndarray(shape)``,
+# ``_reconstruct(ndarray, shape)`` and ``scalar(dtype)`` allocate whatever a 100-byte file asks
+# for; ``ndarray.__setstate__`` of an object array reads past the end of a list shorter than
+# its shape (a crash, or arbitrary objects); and a dtype's state can put a field outside the
+# item or mark plain bytes as object pointers. So the numpy callables are wrapped, and the
+# BUILD step (``__setstate__``) is checked: it is allowed on a fresh empty array and on a dtype
+# not yet used, and the resulting layout must be one numpy's own constructor accepts.
 
 
 def _safe_bytearray(*args: Any) -> bytearray:
@@ -522,6 +581,27 @@ def _safe_bytearray(*args: Any) -> bytearray:
     if len(args) == 1 and isinstance(args[0], int):
         raise pickle.UnpicklingError("bytearray(<int>) is not allowed")
     return bytearray(*args)
+
+
+def _safe_bytes(*args: Any) -> bytes:
+    # Protocols 0-2 write b'' as bytes() (an empty array's data); bytes(10**12) is refused as above.
+    if len(args) == 1 and isinstance(args[0], int):
+        raise pickle.UnpicklingError("bytes(<int>) is not allowed")
+    return bytes(*args)
+
+
+def _from_items(kind: type) -> Callable[..., Any]:
+    # A function, not the class itself: NEWOBJ calls cls.__new__, and frozenset.__new__ would
+    # consume its argument unchecked. Pickles pass the items; a range would fill memory.
+    def make(*args: Any) -> Any:
+        if any(isinstance(a, range) for a in args):
+            raise pickle.UnpicklingError(f"{kind.__name__}(range(...)) is not allowed")
+        return kind(*args)
+
+    return make
+
+
+_SAFE_SET, _SAFE_FROZENSET = _from_items(set), _from_items(frozenset)
 
 
 def _numpy(module: str, name: str) -> Callable[[], Any]:
@@ -536,26 +616,67 @@ def _numpy(module: str, name: str) -> Callable[[], Any]:
     return get
 
 
-# Globals a numeric result pickle legitimately needs (numpy arrays, dtypes, scalars).
-_PICKLE_ALLOWED: dict[tuple[str, str], Callable[[], Any]] = {
-    ("numpy.core.multiarray", "_reconstruct"): _numpy("numpy.core.multiarray", "_reconstruct"),
-    ("numpy._core.multiarray", "_reconstruct"): _numpy("numpy.core.multiarray", "_reconstruct"),
-    ("numpy.core.multiarray", "scalar"): _numpy("numpy.core.multiarray", "scalar"),
-    ("numpy._core.multiarray", "scalar"): _numpy("numpy.core.multiarray", "scalar"),
-    ("numpy.core.numeric", "_frombuffer"): _numpy("numpy.core.numeric", "_frombuffer"),
-    ("numpy._core.numeric", "_frombuffer"): _numpy("numpy.core.numeric", "_frombuffer"),
-    ("numpy", "ndarray"): _numpy("numpy", "ndarray"),
-    ("numpy", "dtype"): _numpy("numpy", "dtype"),
-    ("builtins", "set"): lambda: set,
-    ("builtins", "frozenset"): lambda: frozenset,
-    ("builtins", "complex"): lambda: complex,
-    ("builtins", "slice"): lambda: slice,
-    ("builtins", "range"): lambda: range,
-    ("builtins", "bytearray"): lambda: _safe_bytearray,
-    ("collections", "OrderedDict"): lambda: __import__("collections").OrderedDict,
-    # numpy arrays pickled with protocol <= 2 carry their raw bytes as latin-1 text.
-    ("_codecs", "encode"): lambda: _latin1_encode,
-}
+_np_reconstruct = _numpy("numpy.core.multiarray", "_reconstruct")
+_np_scalar = _numpy("numpy.core.multiarray", "scalar")
+_np_frombuffer = _numpy("numpy.core.numeric", "_frombuffer")
+
+
+def _ndarray_placeholder(*args: Any, **kwargs: Any) -> Any:
+    """What a pickle gets for ``numpy.ndarray``: calling it is refused (``ndarray((2**31,))`` would
+    allocate 2 GiB from a tiny file); as the first argument of ``_reconstruct`` it means ndarray."""
+    raise pickle.UnpicklingError("numpy.ndarray(<shape>) is not allowed (numpy pickles use _reconstruct)")
+
+
+def _is_shape(shape: Any) -> bool:
+    return isinstance(shape, tuple) and all(type(n) is int and n >= 0 for n in shape)
+
+
+# NPY_ITEM_REFCOUNT | NPY_LIST_PICKLE | NPY_ITEM_IS_POINTER | NPY_NEEDS_INIT | NPY_NEEDS_PYAPI:
+# the dtype flags that say "these bytes are object pointers"; a state may not invent them.
+_DTYPE_OBJECT_FLAGS = 0x1F
+
+
+def _check_dtype(dt: Any) -> None:
+    """Refuse a dtype (just given its pickled state) whose layout numpy's constructor would not make."""
+    import numpy as np
+
+    try:
+        if dt.fields is not None:
+            names = list(dt.names or ())
+            titles = [dt.fields[n][2] if len(dt.fields[n]) > 2 else None for n in names]
+            spec: dict[str, Any] = {"names": names, "formats": [dt.fields[n][0] for n in names],
+                                    "offsets": [dt.fields[n][1] for n in names], "itemsize": dt.itemsize}
+            if any(t is not None for t in titles):
+                spec["titles"] = titles
+            rebuilt = np.dtype(spec)  # refuses fields outside the item and overlapping objects
+        elif dt.subdtype is not None:
+            rebuilt = np.dtype(dt.subdtype)
+        else:
+            rebuilt = np.dtype(dt.str)
+    except (TypeError, ValueError, KeyError, IndexError) as exc:
+        raise pickle.UnpicklingError(f"numpy dtype with an invalid layout is not allowed ({exc})") from None
+    if (rebuilt != dt or rebuilt.itemsize != dt.itemsize or set(rebuilt.fields or ()) != set(dt.fields or ())
+            or (rebuilt.flags & _DTYPE_OBJECT_FLAGS) != (dt.flags & _DTYPE_OBJECT_FLAGS)):
+        raise pickle.UnpicklingError(f"numpy dtype {dt} with an inconsistent layout or flags is not allowed")
+
+
+def _check_array_state(array: Any, state: Any) -> None:
+    """Refuse an ndarray ``__setstate__`` that numpy would not check itself."""
+    import numpy as np
+
+    if array.size:
+        raise pickle.UnpicklingError("setting the state of a numpy array that holds data is not allowed")
+    if not isinstance(state, tuple) or len(state) not in (4, 5) or not _is_shape(state[-4]):
+        raise pickle.UnpicklingError("numpy array state of an unexpected form is not allowed")
+    shape, dtype, _fortran, data = state[-4:]
+    count = math.prod(shape)
+    if isinstance(dtype, np.dtype):
+        # numpy copies an object array's items from the list without checking its length
+        if dtype.hasobject and (not isinstance(data, list) or len(data) != count):
+            have = len(data) if isinstance(data, list) else type(data).__name__
+            raise pickle.UnpicklingError(f"object array of shape {shape} with {have} items is not allowed")
+        if dtype.itemsize == 0 and count:  # no bytes to check: any number of elements
+            raise pickle.UnpicklingError(f"array of shape {shape} with zero-size items is not allowed")
 
 
 def _latin1_encode(text: str, encoding: str = "latin1") -> bytes:
@@ -576,18 +697,90 @@ def _py3_name(dotted: str) -> str:
     return _dotted(_compat_pickle.IMPORT_MAPPING.get(module, module), name)
 
 
-class _RestrictedUnpickler(pickle.Unpickler):
+class _RestrictedUnpickler(pickle._Unpickler):
+    """Result-pickle loader: an allowlist of globals, numpy's hooks wrapped, BUILD checked.
+
+    Built on ``pickle._Unpickler``, the pure-Python reference implementation (about 0.2 ms per
+    result pickle, against 0.05 ms for the C one), because only its BUILD opcode can be
+    intercepted (its ``dispatch`` table); array data are single byte strings either way.
+    """
+
+    dispatch = dict(pickle._Unpickler.dispatch)
+
     def __init__(self, file: IO[bytes], source: str) -> None:
         super().__init__(file, encoding="latin1")
         self._source = source
+        self._final: dict[int, Any] = {}  # dtypes whose layout numpy has used (kept alive: ids stay unique)
+
+    def _finalise(self, *dtypes: Any) -> None:
+        import numpy as np
+
+        for dt in dtypes:
+            if isinstance(dt, np.dtype):
+                self._final[id(dt)] = dt
+
+    def _reconstruct(self, subtype: Any, shape: Any, dtype: Any) -> Any:
+        import numpy as np
+
+        # numpy writes _reconstruct(ndarray, (0,), 'b') and the real shape and data in the state
+        if subtype is not _ndarray_placeholder:
+            raise pickle.UnpicklingError(f"numpy _reconstruct of {subtype!r} is not allowed")
+        if not _is_shape(shape) or math.prod(shape) != 0:
+            raise pickle.UnpicklingError(f"numpy _reconstruct with shape {shape!r} is not allowed "
+                                         "(numpy pickles an empty array and sets its data from the file)")
+        self._finalise(dtype)
+        return _np_reconstruct()(np.ndarray, shape, dtype)
+
+    def _frombuffer(self, buf: Any, dtype: Any, shape: Any, order: str = "C") -> Any:
+        if type(buf) not in (bytes, bytearray):  # a view of an array could outlive that array's data
+            raise pickle.UnpicklingError(f"numpy _frombuffer of a {type(buf).__name__} is not allowed")
+        self._finalise(dtype)
+        return _np_frombuffer()(buf, dtype, shape, order)
+
+    def _scalar(self, dtype: Any, *data: Any) -> Any:
+        if len(data) != 1:  # scalar(dtype) allocates dtype.itemsize bytes (a 'V2000000000': 2 GB)
+            raise pickle.UnpicklingError("numpy scalar without its data is not allowed")
+        self._finalise(dtype)
+        return _np_scalar()(dtype, *data)
+
+    def _dtype(self, obj: Any, align: Any = False, _copy: Any = True) -> Any:
+        import numpy as np
+
+        # numpy pickles name the type ('<f8', 'V12'); fields come in the (checked) BUILD state. A
+        # spec of other dtypes could hold one whose state changes after this layout is checked.
+        if not isinstance(obj, str):
+            raise pickle.UnpicklingError(f"numpy.dtype({type(obj).__name__}) is not allowed")
+        return np.dtype(obj, bool(align), True)  # always a copy: a BUILD must not touch numpy's shared dtypes
+
+    # Globals a numeric result pickle legitimately needs (numpy arrays, dtypes, scalars).
+    _ALLOWED: dict[tuple[str, str], Callable[["_RestrictedUnpickler"], Any]] = {
+        ("numpy.core.multiarray", "_reconstruct"): lambda u: u._reconstruct,
+        ("numpy._core.multiarray", "_reconstruct"): lambda u: u._reconstruct,
+        ("numpy.core.multiarray", "scalar"): lambda u: u._scalar,
+        ("numpy._core.multiarray", "scalar"): lambda u: u._scalar,
+        ("numpy.core.numeric", "_frombuffer"): lambda u: u._frombuffer,
+        ("numpy._core.numeric", "_frombuffer"): lambda u: u._frombuffer,
+        ("numpy", "ndarray"): lambda u: _ndarray_placeholder,
+        ("numpy", "dtype"): lambda u: u._dtype,
+        ("builtins", "set"): lambda u: _SAFE_SET,
+        ("builtins", "frozenset"): lambda u: _SAFE_FROZENSET,
+        ("builtins", "complex"): lambda u: complex,
+        ("builtins", "slice"): lambda u: slice,
+        ("builtins", "range"): lambda u: range,
+        ("builtins", "bytearray"): lambda u: _safe_bytearray,
+        ("builtins", "bytes"): lambda u: _safe_bytes,
+        ("collections", "OrderedDict"): lambda u: __import__("collections").OrderedDict,
+        # numpy arrays pickled with protocol <= 2 carry their raw bytes as latin-1 text.
+        ("_codecs", "encode"): lambda u: _latin1_encode,
+    }
 
     def find_class(self, module: str, name: str) -> Any:
         # Protocol <= 2 pickles (and Python 2 ones) use Python 2 names such as __builtin__.set.
         module, name = _compat_pickle.NAME_MAPPING.get((module, name), (module, name))
         module = _compat_pickle.IMPORT_MAPPING.get(module, module)
-        get = _PICKLE_ALLOWED.get((module, name))
+        get = self._ALLOWED.get((module, name))
         if get is not None:
-            return get()
+            return get(self)
         raise UnsafeFileError(
             f"{self._source}: refused to unpickle global {_dotted(module, name)} "
             "(result pickles may contain only numpy arrays/dtypes, builtin containers and scalars)"
@@ -596,13 +789,34 @@ class _RestrictedUnpickler(pickle.Unpickler):
     def persistent_load(self, pid: Any) -> Any:
         raise UnsafeFileError(f"{self._source}: refused a persistent reference {str(pid)[:60]!r} in a result pickle")
 
+    def load_build(self) -> None:
+        import numpy as np
+
+        inst, state = self.stack[-2], self.stack[-1]
+        if isinstance(inst, np.dtype):
+            if self._final.get(id(inst)) is inst:
+                raise pickle.UnpicklingError("changing the state of a numpy dtype already in use is not allowed")
+            super().load_build()
+            _check_dtype(inst)
+            self._finalise(inst, *(f[0] for f in (inst.fields or {}).values()), *(inst.subdtype or ())[:1])
+        elif isinstance(inst, np.ndarray):
+            _check_array_state(inst, state)
+            self._finalise(state[-3])
+            super().load_build()
+        else:  # e.g. a wrapper function's __dict__: only numpy's own objects have a pickled state
+            raise pickle.UnpicklingError(f"setting the state of a {type(inst).__name__} is not allowed")
+
+    dispatch[pickle.BUILD[0]] = load_build
+
 
 def safe_load_pickle(path: str | os.PathLike) -> Any:
     """Unpickle ``path`` allowing only numpy arrays/dtypes, builtin containers and scalars.
 
     Raises :class:`UnsafeFileError` naming the file and the refused global (or
     persistent reference), and :class:`DataError` for a missing, truncated or
-    malformed file. Nothing in the file runs: a refused global is never imported.
+    malformed file, or one whose numpy data would allocate memory the file does not
+    hold or are inconsistent (numpy itself does not check). Nothing in the file runs:
+    a refused global is never imported.
     """
     path = Path(path)
     try:
@@ -984,7 +1198,10 @@ def safe_extract(
     while streaming. If the archive turns out corrupt midway (or the disk fills)
     every file and folder this call created is removed again and
     :class:`DataError` (or :class:`DiskFullError`) is raised, so nothing partial
-    remains. An archive that does not fit the free space is refused up front.
+    remains in a new ``dest``; files that already existed in ``dest`` and were
+    replaced before the failure keep their new content (extract into a fresh
+    folder, e.g. :func:`make_temp_dir`, and rename it to keep the old tree intact).
+    An archive that does not fit the free space is refused up front.
     Returns the extracted files and links, in archive order.
     """
     archive = Path(archive)

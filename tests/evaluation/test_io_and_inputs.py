@@ -152,3 +152,38 @@ def test_predictions_file_category_set_must_match_protocol(tmp_path):
     write_predictions(tmp_path / "p.npz", random_records(1, 3))
     with pytest.raises(DataError, match="categories is 'nocs'"):
         evaluate_files([tmp_path / "p.npz"], "housecat")
+
+
+@pytest.mark.parametrize("argv, option", [
+    (["--top-n", "-3"], "--top-n -3"), (["--top-n", "0"], "--top-n 0"),
+    (["--score-threshold", "7"], "--score-threshold 7.0"), (["--score-threshold", "nan"], "--score-threshold nan"),
+    (["--viz-count", "-1"], "--viz-count -1"),
+])
+def test_evaluate_refuses_out_of_range_flags_before_any_work(tmp_path, capsys, argv, option):
+    # the schema's ranges (evaluation.top_n >= 1, score_threshold in [0, 1]) hold for the flags too:
+    # --top-n -3 used to be recorded (and mean "keep all"), a NaN threshold failed after evaluating
+    from yopo.cli import main
+
+    pred = tmp_path / "pred.npz"
+    write_predictions(pred, random_records(1, 3))
+    out = tmp_path / "m.json"
+    assert main(["evaluate", str(pred), "--out", str(out), *argv]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith(f"error: {option}: must be") and len(err.strip().splitlines()) == 1
+    assert not out.exists()
+
+
+@pytest.mark.parametrize("command, argv, option", [
+    ("predict", ["--top-n", "0"], "--top-n 0"), ("predict", ["--score-threshold", "-0.5"], "--score-threshold -0.5"),
+    ("predict", ["--nms-iou", "nan"], "--nms-iou nan"), ("predict", ["--viz-max", "-2"], "--viz-max -2"),
+    ("viz", ["--score-threshold", "inf"], "--score-threshold inf"), ("viz", ["--count", "-1"], "--count -1"),
+])
+def test_predict_and_viz_refuse_out_of_range_flags_first(tmp_path, capsys, command, argv, option):
+    # checked before the checkpoint or the predictions are even opened (both are missing here)
+    from yopo.cli import main
+
+    base = {"predict": ["predict", "--checkpoint", str(tmp_path / "no.pt"), "--index", str(tmp_path), "--out",
+                        str(tmp_path / "p.npz")],
+            "viz": ["viz", str(tmp_path / "no.npz"), "--image-root", str(tmp_path), "--out", str(tmp_path / "v")]}
+    assert main([*base[command], *argv]) == 2
+    assert capsys.readouterr().err.startswith(f"error: {option}: must be")

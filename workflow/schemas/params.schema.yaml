@@ -58,8 +58,8 @@ properties:
           seed: {$ref: "#/$defs/nonneg_int", default: 0}
           width: {type: integer, minimum: 64, default: 640}
           height: {type: integer, minimum: 64, default: 480}
-          real: {$ref: "#/$defs/split_counts"}
-          camera: {$ref: "#/$defs/split_counts"}
+          real: {$ref: "#/$defs/split_counts", default: {train: 600, test: 96}}
+          camera: {$ref: "#/$defs/split_counts", default: {train: 200, test: 0}}
           min_objects: {$ref: "#/$defs/pos_int", default: 1}
           max_objects: {type: integer, minimum: 1, maximum: 12, default: 6}
           max_distractors: {$ref: "#/$defs/nonneg_int", default: 2}
@@ -361,7 +361,8 @@ properties:
 
   variants:
     type: object
-    propertyNames: {pattern: "^[a-z0-9][a-z0-9_]*$"}
+    # "base" means "no variant" (yopo.config.apply_variant): a variant of that name would be ignored
+    propertyNames: {pattern: "^[a-z0-9][a-z0-9_]*$", not: {const: base}}
     additionalProperties:
       type: object
       additionalProperties: false

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 
+from . import SET_HELP
 from ..categories import CATEGORY_SETS
 from ..config import DEFAULT_PARAMS, load_params
 from ..io import YopoError
@@ -24,7 +25,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--out", help="init checkpoint to write (the report goes next to it, .json)")
     parser.add_argument("--params", default=str(DEFAULT_PARAMS), help="params YAML")
     parser.add_argument("--variant", default=None, help="named variant of the params")
-    parser.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE")
+    parser.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
+                        help=f"override a params value {SET_HELP}")
     parser.add_argument("--categories", choices=sorted(CATEGORY_SETS), default="nocs",
                         help="category set giving K when model.num_classes is null (the names of "
                              "yopo.categories and of workflow.suites.<s>.categories)")

@@ -12,6 +12,7 @@ Two modes:
 from __future__ import annotations
 
 import argparse
+import math
 import sys
 from pathlib import Path
 
@@ -59,10 +60,17 @@ def _log(msg: str) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    from . import check_count, check_score, check_top_n
     from .. import predict as P
 
     if args.batch_size < 1:
         raise ConfigError(f"--batch-size {args.batch_size}: must be at least 1")
+    check_top_n(args.top_n)
+    check_score(args.score_threshold)
+    if args.nms_iou is not None and not (math.isfinite(args.nms_iou) and args.nms_iou < 1.0):
+        raise ConfigError(f"--nms-iou {args.nms_iou}: must be a 2D IoU in (0, 1), or 0 for no NMS")
+    check_count(args.viz_max, "--viz-max")
+    check_count(args.limit, "--limit")
     if bool(args.images) == bool(args.index):
         raise ConfigError("give either image files/folders or --index DIR (not both, not neither)")
     if args.images and args.intrinsics is None:

@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import json
 
+from . import SET_HELP
 from ..config import DEFAULT_PARAMS, load_params
 from ..data import prepare_dataset
 
@@ -20,7 +21,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--out", required=True, help="index folder to write (results/index/<dataset>_<split>)")
     parser.add_argument("--params", default=str(DEFAULT_PARAMS), help="params YAML (data.prepare section)")
     parser.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
-                        help="override a params value, e.g. --set data.prepare.mug_convention=nocs")
+                        help=f"override a params value, e.g. --set data.prepare.mug_convention=nocs {SET_HELP}")
     parser.add_argument("--workers", type=int, default=1, help="worker processes")
     parser.add_argument("--no-progress", action="store_true")
 

@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import json
 
+from . import SET_HELP
 from ..config import DEFAULT_PARAMS, load_params
 from ..data.synthetic import FLAVOURS, SPLITS, generate_dataset, options_from_params
 
@@ -27,7 +28,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--params", default=str(DEFAULT_PARAMS), help="params YAML (default: params.yaml)")
     parser.add_argument("--variant", default=None, help="named params variant to apply")
     parser.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
-                        help="override a params value, e.g. --set data.synthetic.max_objects=3 (repeatable)")
+                        help=f"override a params value, e.g. --set data.synthetic.max_objects=3 {SET_HELP}")
     parser.add_argument("--jobs", type=int, default=1,
                         help="render scenes in this many processes (same output as 1; default 1)")
     parser.add_argument("--quiet", action="store_true", help="no progress lines")

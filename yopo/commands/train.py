@@ -32,6 +32,8 @@ import argparse
 import os
 import shlex
 
+from . import SET_HELP
+
 HELP = "Train or fine-tune YOPO (one stage) into a run folder; resumable, DDP via torchrun."
 
 
@@ -39,7 +41,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--params", default="params.yaml", help="params YAML (default: params.yaml)")
     parser.add_argument("--variant", default=None, help="named variant(s) of params.yaml to apply (a or a+b)")
     parser.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
-                        help="override a value, e.g. --set train.epochs=1 (repeatable)")
+                        help=f"override a value, e.g. --set train.epochs=1 {SET_HELP}")
     parser.add_argument("--train-index", nargs="+", required=True, metavar="DIR",
                         help="index folder(s) (or names under results/index) joined for training")
     parser.add_argument("--val-index", default=None, metavar="DIR",

@@ -25,7 +25,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    from . import check_count, check_score
     from ..categories import CATEGORY_SETS
+
+    check_score(args.score_threshold)
+    check_count(args.count, "--count")
     from ..io import DataError
     from ..evaluation.io import load_results
     from ..viz import parse_intrinsics, write_examples
