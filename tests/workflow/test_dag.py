@@ -103,6 +103,16 @@ def test_a_moved_results_tree_is_refused_with_the_key(tmp_path):
     assert r.returncode != 0 and "paths.results: 'elsewhere'" in r.stdout, r.stdout[-2000:]
 
 
+def test_a_key_given_twice_in_params_yaml_stops_the_workflow_with_its_line(tmp_path):
+    # YAML keeps the last of two equal keys silently; the commands refuse it, so the workflow does too
+    clone = fresh_clone(tmp_path)
+    text = (clone / "params.yaml").read_text(encoding="utf-8")
+    (clone / "params.yaml").write_text(text.replace("  lr_drop_epochs: [11]", "  lr_drop_epochs: [11]\n  lr_drop_epochs: [10]", 1),
+                                       encoding="utf-8")
+    r = snakemake(clone, "results/synthetic_tiny.json", "-n")
+    assert r.returncode != 0 and "train.lr_drop_epochs: duplicate key 'lr_drop_epochs'" in r.stdout, r.stdout[-2000:]
+
+
 def test_cpu_processes_train_in_as_many_processes(tmp_path):
     clone = fresh_clone(tmp_path)
     def train_command(out: str) -> tuple[int, str]:

@@ -58,11 +58,15 @@ def _dotted_diff(a, b, prefix=""):
 def _require_params_file_config():
     """The yopo commands read params.yaml itself, so Snakemake's config must be exactly that file:
     a --config / --configfile override would reach the rules' params but not the commands."""
-    import yaml
     from snakemake.utils import validate
 
-    with open("params.yaml", encoding="utf-8") as fh:
-        ref = yaml.safe_load(fh) or {}
+    from yopo.config import load_yaml
+    from yopo.io import ConfigError
+
+    try:  # strictly, as the commands read it: a key given twice stops here with its line
+        ref = load_yaml("params.yaml") or {}
+    except ConfigError as exc:
+        raise WorkflowError(str(exc)) from None
     validate(ref, os.path.join(workflow.basedir, "workflow", "schemas", "params.schema.yaml"))  # same defaults
     diff = _dotted_diff(ref, dict(config))
     if diff:

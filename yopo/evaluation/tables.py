@@ -156,11 +156,9 @@ def _metric_rows(section: str, label: str, paper: Mapping[str, float | None] | N
 def _variant_descriptions() -> dict[str, str]:
     """Row text of each ablation variant from params.yaml (best effort; empty if unreadable)."""
     try:
-        import yaml
+        from ..config import DEFAULT_PARAMS, load_yaml
 
-        from ..config import DEFAULT_PARAMS
-
-        variants = yaml.safe_load(Path(DEFAULT_PARAMS).read_text(encoding="utf-8")).get("variants", {}) or {}
+        variants = load_yaml(DEFAULT_PARAMS).get("variants", {}) or {}
         return {k: str(v.get("row", "")).replace(" | ", ", ") for k, v in variants.items() if isinstance(v, Mapping)}
     except Exception:  # noqa: BLE001 - descriptions are cosmetic
         return {}
