@@ -164,6 +164,33 @@ def _(ws, tmp):
     return Case(_train_argv(ws, tmp, p), [str(p)], [tmp / "run"])
 
 
+@builder("params_nan")
+def _(ws, tmp):
+    p = _bad_params(ws, tmp, {"train": {"lr": float("nan")}})
+    return Case(_train_argv(ws, tmp, p), [str(p)], [tmp / "run"])
+
+
+@builder("params_float_for_integer")
+def _(ws, tmp):
+    p = _bad_params(ws, tmp, {"train": {"warmup_steps": 1000.0}})
+    return Case(_train_argv(ws, tmp, p), [str(p)], [tmp / "run"])
+
+
+@builder("params_duplicate_key")
+def _(ws, tmp):
+    p = tmp / "params.yaml"
+    text = ws.params.read_text(encoding="utf-8")
+    assert "\n  lr_drop_epochs:" in text
+    p.write_text(text.replace("\n  lr_drop_epochs:", "\n  lr_drop_epochs: [10]\n  lr_drop_epochs:", 1), encoding="utf-8")
+    return Case(_train_argv(ws, tmp, p), [str(p)], [tmp / "run"])
+
+
+@builder("params_malformed_override")
+def _(ws, tmp):
+    return Case(_train_argv(ws, tmp, ws.params, "--set", "train.adam_betas=[0.9, 0.99"),
+                ["train.adam_betas=[0.9, 0.99"], [tmp / "run"])
+
+
 # --------------------------------------------------------------------------- data (prepare)
 
 
@@ -369,6 +396,12 @@ def _bad_result(ws: Workspace, tmp: Path, edit: Callable[[dict], None], name: st
 @builder("results_mismatched_lengths")
 def _(ws, tmp):
     return _bad_result(ws, tmp, lambda d: d.update(pred_scores=d["pred_scores"][:1]))
+
+
+@builder("results_top_n_below_one")
+def _(ws, tmp):
+    return Case(["evaluate", ws.result_pkl, "--out", tmp / "metrics.json", "--params", ws.params, "--top-n", "-3"],
+                ["--top-n -3"], [tmp / "metrics.json"])
 
 
 @builder("results_nan_pose")
