@@ -20,8 +20,9 @@ Examples::
 Outputs in ``--out``: ``model.pt`` (inference weights), ``checkpoints/last.pt`` (resumable state),
 ``metrics/train.tsv``, ``metrics/eval.tsv``, ``metrics.json`` and ``train_summary.json``.
 Multi-GPU runs are started by ``torchrun`` (its environment selects DDP), or by ``--nproc-per-node
-N``, which starts torchrun itself (``--standalone``, one node); a plain call is one process. ``--resume`` continues from ``checkpoints/last.pt`` when there is one and starts
-fresh otherwise; without it an existing checkpoint is an error. ``--branch-from CKPT`` starts a
+N``, which starts torchrun itself (``--standalone``, one node); a plain call is one process.
+``--resume`` continues from ``checkpoints/last.pt`` when there is one and starts fresh otherwise;
+without it an existing checkpoint is an error. ``--branch-from CKPT`` starts a
 new run folder from another run's checkpoint with other params (a paired ablation: both share every
 step up to it), e.g. from the lr drop of a run trained with ``train.keep_checkpoint_steps``.
 """
