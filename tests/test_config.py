@@ -247,7 +247,7 @@ def test_malformed_set_value_is_a_one_line_error(capsys, value):
 
 def test_params_path_that_is_not_a_readable_utf8_file(tmp_path, capsys):
     assert main(["validate", str(tmp_path)]) == 2
-    assert f"{tmp_path}: is a folder, expected a YAML params file" in capsys.readouterr().err
+    assert f"{tmp_path}: is a folder, expected a params file" in capsys.readouterr().err
     p = tmp_path / "latin1.yaml"
     p.write_bytes("seed: 1  # caf\xe9\n".encode("latin-1"))
     assert main(["validate", str(p)]) == 2

@@ -302,7 +302,7 @@ def test_read_json_is_as_strict_as_the_writer(tmp_path, text, expect):
 def test_read_json_through_a_file_is_a_data_error(tmp_path):
     afile = tmp_path / "afile"
     afile.write_text("x")
-    with pytest.raises(DataError, match="afile/meta.json: cannot be read"):
+    with pytest.raises(DataError, match="afile/meta.json: cannot read the JSON file"):
         yio.read_json(afile / "meta.json")
 
 

@@ -25,7 +25,7 @@ from typing import Any, Iterable, Iterator, Mapping
 
 import yaml
 
-from .io import ConfigError
+from .io import ConfigError, read_text
 
 REPO_ROOT = Path(__file__).resolve().parent.parent
 SCHEMA_PATH = REPO_ROOT / "workflow" / "schemas" / "params.schema.yaml"
@@ -102,19 +102,7 @@ def load_yaml(path: str | Path, what: str = "params file") -> Any:
     """Read a YAML file with :func:`parse_yaml`; a missing, unreadable, non-UTF-8 or malformed
     file (or a folder) raises :class:`ConfigError` naming it."""
     source = str(path)
-    try:
-        with open(path, encoding="utf-8") as fh:
-            text = fh.read()
-    except FileNotFoundError:
-        raise ConfigError(f"{source}: {what} not found") from None
-    except IsADirectoryError:
-        raise ConfigError(f"{source}: is a folder, expected a YAML {what}") from None
-    except PermissionError:
-        raise ConfigError(f"{source}: permission denied (cannot read the {what})") from None
-    except UnicodeDecodeError as exc:
-        raise ConfigError(f"{source}: not UTF-8 text ({exc.reason} at byte {exc.start})") from None
-    except OSError as exc:  # e.g. NotADirectoryError: a file used as a folder in the path
-        raise ConfigError(f"{source}: cannot read the {what} ({exc.strerror or exc})") from None
+    text = read_text(path, what, ConfigError)
     return parse_yaml(text, source)
 
 

@@ -471,6 +471,25 @@ def write_json_atomic(path: str | os.PathLike, obj: Any, indent: int | None = 2)
     write_text_atomic(path, text + "\n")
 
 
+def read_text(path: str | os.PathLike, what: str = "file", error: type[YopoError] | None = None) -> str:
+    """The UTF-8 text of ``path``. A missing, unreadable or non-UTF-8 file, or a folder, raises
+    ``error`` (default :class:`DataError`) naming it and saying what it should be (``what``)."""
+    err = error or DataError
+    try:
+        with open(path, encoding="utf-8") as fh:
+            return fh.read()
+    except FileNotFoundError:
+        raise err(f"{path}: {what} not found") from None
+    except IsADirectoryError:
+        raise err(f"{path}: is a folder, expected a {what}") from None
+    except PermissionError:
+        raise err(f"{path}: permission denied (cannot read the {what})") from None
+    except UnicodeDecodeError as exc:
+        raise err(f"{path}: not UTF-8 text ({exc.reason} at byte {exc.start})") from None
+    except OSError as exc:  # e.g. NotADirectoryError: a file used as a folder in the path
+        raise err(f"{path}: cannot read the {what} ({exc.strerror or exc})") from None
+
+
 def read_json(path: str | os.PathLike) -> Any:
     """Read a JSON file; a missing, unreadable or malformed file raises :class:`DataError` naming it.
 
@@ -491,21 +510,11 @@ def read_json(path: str | os.PathLike) -> Any:
             out[key] = value
         return out
 
+    text = read_text(path, "JSON file")
     try:
-        with open(path, encoding="utf-8") as fh:
-            return json.load(fh, parse_constant=refuse_constant, object_pairs_hook=unique_keys)
-    except FileNotFoundError:
-        raise DataError(f"{path}: file not found") from None
-    except IsADirectoryError:
-        raise DataError(f"{path}: is a folder, expected a JSON file") from None
-    except PermissionError:
-        raise DataError(f"{path}: permission denied") from None
-    except UnicodeDecodeError as exc:
-        raise DataError(f"{path}: not UTF-8 text ({exc.reason} at byte {exc.start})") from None
+        return json.loads(text, parse_constant=refuse_constant, object_pairs_hook=unique_keys)
     except json.JSONDecodeError as exc:
         raise DataError(f"{path}: not valid JSON ({exc})") from None
-    except OSError as exc:  # e.g. NotADirectoryError: a file used as a folder in the path
-        raise DataError(f"{path}: cannot be read ({exc.strerror or exc})") from None
 
 
 # --------------------------------------------------------------------------- checksums
