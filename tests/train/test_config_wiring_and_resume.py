@@ -11,7 +11,7 @@ from yopo.config import load_params
 from yopo.train.losses import build_criterion
 from yopo.train.matcher import build_matcher
 
-from .toy import ToyStep, flat_params, make_trainer, toy_settings
+from .toy import Interrupted, ToyStep, flat_params, make_trainer, toy_settings
 
 
 def test_interm_coef_and_matcher_focal_alpha_reach_the_objects():
@@ -40,20 +40,11 @@ def test_gradients_are_clipped_before_the_optimizer_step(tmp_path):
 
 
 def test_resume_from_a_mid_epoch_checkpoint_is_bitwise_equal(tmp_path):
-    class Interrupted(Exception):
-        pass
-
-    class StopAt(ToyStep):
-        def __call__(self, model, batch):
-            if self.calls == 2 * 3:  # 2 micro-batches per step: the second call of step 4 of epoch 1
-                raise Interrupted
-            return super().__call__(model, batch)
-
     s = toy_settings(epochs=2, checkpoint_every_steps=2)
     ref = make_trainer(tmp_path / "ref", s)
     ref.fit()
-    with pytest.raises(Interrupted):
-        make_trainer(tmp_path / "run", s, step_fn=StopAt()).fit()
+    with pytest.raises(Interrupted):  # in step 4 of epoch 1, after the checkpoint of step 2
+        make_trainer(tmp_path / "run", s, step_fn=ToyStep(stop_after=6)).fit()
     ck = torch.load(tmp_path / "run" / "checkpoints" / "last.pt", weights_only=False)
     assert ck["progress"]["step_in_epoch"] == 2  # a checkpoint inside the epoch
     resumed = make_trainer(tmp_path / "run", s)

@@ -17,7 +17,7 @@ from yopo.io import safe_torch_load
 from yopo.train import checkpoint as ckpt_mod
 from yopo.train.checkpoint import CheckpointError, last_checkpoint, load_checkpoint
 
-from .toy import ToyStep, flat_params, killed_writer_temp, live_writer_temp, make_trainer, toy_settings
+from .toy import Interrupted, ToyStep, flat_params, killed_writer_temp, live_writer_temp, make_trainer, toy_settings
 
 TOY = Path(__file__).with_name("toy.py")
 ENV = {**os.environ, "OMP_NUM_THREADS": "1", "PYTHONPATH": str(TOY.parents[2])}
@@ -50,20 +50,11 @@ def test_sigkill_at_random_step_then_resume_is_bitwise_equal(tmp_path, workers):
 
 
 def test_in_process_resume_and_checkpoint_content(tmp_path):
-    class Interrupted(Exception):
-        pass
-
-    class StopAfterEpochOne(ToyStep):
-        def __call__(self, model, batch):
-            if self.calls == 12:  # 6 steps x 2 micro-batches: the first call of epoch 2
-                raise Interrupted
-            return super().__call__(model, batch)
-
     s = toy_settings(epochs=2, checkpoint_every_steps=3)
     ref = make_trainer(tmp_path / "ref", s)
     ref.fit()
-    with pytest.raises(Interrupted):
-        make_trainer(tmp_path / "run", s, step_fn=StopAfterEpochOne()).fit()
+    with pytest.raises(Interrupted):  # at the first step of epoch 2 (6 steps x 2 micro-batches)
+        make_trainer(tmp_path / "run", s, step_fn=ToyStep(stop_after=12)).fit()
     ck = load_checkpoint(last_checkpoint(tmp_path / "run"))
     assert set(ck) >= {"model", "optimizer", "scheduler", "scaler", "rng", "progress", "batch", "settings"}
     assert ck["progress"]["global_step"] == 6 and ck["progress"]["epoch"] == 1

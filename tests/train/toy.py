@@ -68,15 +68,23 @@ class ToyModel(nn.Module):
         return self.head(f), self.aux(f)
 
 
-class ToyStep:
-    """step_fn: two loss terms with weights, optionally poisoned at one call."""
+class Interrupted(Exception):
+    """Raised by :class:`ToyStep` after ``stop_after`` calls: an in-process stand-in for a killed run."""
 
-    def __init__(self, kill_at: int | None = None, nan_at: int | None = None, oom_at: int | None = None) -> None:
+
+class ToyStep:
+    """step_fn: two loss terms with weights, optionally poisoned at one call, or interrupted after
+    ``stop_after`` calls (a micro-batch each: with 2 per step, 6 calls are 3 optimizer steps)."""
+
+    def __init__(self, kill_at: int | None = None, nan_at: int | None = None, oom_at: int | None = None,
+                 stop_after: int | None = None) -> None:
         self.calls = 0
-        self.kill_at, self.nan_at, self.oom_at = kill_at, nan_at, oom_at
+        self.kill_at, self.nan_at, self.oom_at, self.stop_after = kill_at, nan_at, oom_at, stop_after
         self.weight_dict = {"loss_reg": 5.0, "loss_aux": 1.0}
 
     def __call__(self, model, batch):
+        if self.stop_after is not None and self.calls == self.stop_after:
+            raise Interrupted
         self.calls += 1
         if self.kill_at is not None and self.calls == self.kill_at:
             os.kill(os.getpid(), signal.SIGKILL)
