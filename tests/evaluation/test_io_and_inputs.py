@@ -175,7 +175,8 @@ def test_evaluate_refuses_out_of_range_flags_before_any_work(tmp_path, capsys, a
 
 @pytest.mark.parametrize("command, argv, option", [
     ("predict", ["--top-n", "0"], "--top-n 0"), ("predict", ["--score-threshold", "-0.5"], "--score-threshold -0.5"),
-    ("predict", ["--nms-iou", "nan"], "--nms-iou nan"), ("predict", ["--viz-max", "-2"], "--viz-max -2"),
+    ("predict", ["--nms-iou", "nan"], "--nms-iou nan"), ("predict", ["--nms-iou", "-0.5"], "--nms-iou -0.5"),
+    ("predict", ["--viz-max", "-2"], "--viz-max -2"),
     ("viz", ["--score-threshold", "inf"], "--score-threshold inf"), ("viz", ["--count", "-1"], "--count -1"),
 ])
 def test_predict_and_viz_refuse_out_of_range_flags_first(tmp_path, capsys, command, argv, option):

@@ -37,12 +37,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     from . import check_count, check_score, check_top_n
     from ..config import DEFAULT_PARAMS, load_params
+    from ..evaluation.io import load_results, result_files
+    from ..evaluation.nocs_metrics import evaluate, get_protocol, write_metrics
 
     check_top_n(args.top_n)
     check_score(args.score_threshold)
     check_count(args.viz_count, "--viz-count")
-    from ..evaluation.io import load_results, result_files
-    from ..evaluation.nocs_metrics import evaluate, get_protocol, write_metrics
 
     params = load_params(args.params or DEFAULT_PARAMS)["evaluation"]
     proto = get_protocol(args.protocol or params["protocol"])

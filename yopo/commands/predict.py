@@ -67,7 +67,7 @@ def run(args: argparse.Namespace) -> int:
         raise ConfigError(f"--batch-size {args.batch_size}: must be at least 1")
     check_top_n(args.top_n)
     check_score(args.score_threshold)
-    if args.nms_iou is not None and not (math.isfinite(args.nms_iou) and args.nms_iou < 1.0):
+    if args.nms_iou is not None and not (math.isfinite(args.nms_iou) and 0.0 <= args.nms_iou < 1.0):
         raise ConfigError(f"--nms-iou {args.nms_iou}: must be a 2D IoU in (0, 1), or 0 for no NMS")
     check_count(args.viz_max, "--viz-max")
     check_count(args.limit, "--limit")
