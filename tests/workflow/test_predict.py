@@ -96,6 +96,26 @@ def test_boxes_come_back_in_original_pixels_and_poses_do_not_change_with_resizin
     assert np.allclose(np.linalg.det(d_big["R"]), 1, atol=1e-4) and (d_big["size"] > 0).all()
 
 
+def test_a_resize_that_changes_the_aspect_ratio_scales_K_per_axis(checkpoint):
+    # 320 x 240 to 160 x 100: sx = 1/2, sy = 5/12, so K must scale per axis and the model must see (H, W)
+    from yopo.geometry.camera import scale_intrinsics
+    from yopo.postprocess import postprocess
+
+    pred = Predictor.from_checkpoint(checkpoint, device="cpu", top_n=5)
+    pred.params["train"]["input_size"] = [160, 100]  # (W, H)
+    big, K = _image(4), parse_intrinsics("real")
+    x, K_in = pred.prepare(big, K)
+    assert x.shape == (3, 100, 160)
+    assert np.allclose(K_in, scale_intrinsics(K, 0.5, 100 / 240))
+    det = pred.predict([big], [K])[0]
+    with torch.no_grad():  # the same network input, run by hand with its (H, W) size
+        out = pred.model(x[None], torch.zeros((1, 100, 160), dtype=torch.bool),
+                         intrinsics=torch.as_tensor(K_in[None], dtype=torch.float32), image_sizes=torch.tensor([[100, 160]]))
+    ref = postprocess(out, torch.tensor([[100, 160]]), box_sizes=torch.tensor([[240, 320]]), **pred.options.kwargs())[0]
+    for key in ("class_ids", "scores", "boxes", "R", "t", "size"):
+        assert np.allclose(det[key], ref[key], atol=1e-5), key
+
+
 def test_a_batch_gives_the_same_detections_as_single_images(checkpoint):
     pred = Predictor.from_checkpoint(checkpoint, device="cpu", top_n=4)
     imgs, K = [_image(2), _image(3)], parse_intrinsics("real")
