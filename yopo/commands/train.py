@@ -34,12 +34,14 @@ import os
 import shlex
 
 from . import SET_HELP
+from ..config import DEFAULT_PARAMS
 
 HELP = "Train or fine-tune YOPO (one stage) into a run folder; resumable, DDP via torchrun."
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--params", default="params.yaml", help="params YAML (default: params.yaml)")
+    parser.add_argument("--params", default=str(DEFAULT_PARAMS),
+                        help="params YAML (default: params.yaml of the repository, as the other commands)")
     parser.add_argument("--variant", default=None, help="named variant(s) of params.yaml to apply (a or a+b)")
     parser.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
                         help=f"override a value, e.g. --set train.epochs=1 {SET_HELP}")
