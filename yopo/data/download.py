@@ -23,7 +23,6 @@ top-level folder if asked; it writes a marker JSON (file count, archive digest) 
 
 from __future__ import annotations
 
-import hashlib
 import http.client
 import io
 import os
@@ -36,18 +35,14 @@ import urllib.request
 from pathlib import Path
 from typing import IO, Any, Callable
 
-from ..io import DataError, clean_stale_temps, make_temp_dir, safe_extract, write_json_atomic
+from ..io import DataError, clean_stale_temps, file_digest, make_temp_dir, safe_extract, write_json_atomic
 
 CHUNK = 1 << 20
 
 
 def sha256_file(path: str | os.PathLike, chunk: int = CHUNK) -> str:
-    """Hex SHA-256 of a file."""
-    h = hashlib.sha256()
-    with open(path, "rb") as fh:
-        while b := fh.read(chunk):
-            h.update(b)
-    return h.hexdigest()
+    """Hex SHA-256 of a file (:func:`yopo.io.file_digest`)."""
+    return file_digest(path, "sha256", chunk)
 
 
 class _Response:

@@ -24,7 +24,6 @@ ignored.
 
 from __future__ import annotations
 
-import hashlib
 import os
 import re
 import sys
@@ -37,7 +36,7 @@ from typing import Any, Callable, Mapping
 import torch
 from torch import Tensor, nn
 
-from ..io import DataError, YopoError, atomic_write, safe_torch_load, write_json_atomic
+from ..io import DataError, YopoError, atomic_write, file_digest, safe_torch_load, write_json_atomic
 
 __all__ = [
     "WeightSource",
@@ -137,11 +136,8 @@ def default_source(backbone: str, num_feature_levels: int) -> str:
 
 
 def sha256_file(path: str | os.PathLike, chunk: int = 1 << 20) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for block in iter(lambda: f.read(chunk), b""):
-            h.update(block)
-    return h.hexdigest()
+    """Hex SHA-256 of a file (:func:`yopo.io.file_digest`)."""
+    return file_digest(path, "sha256", chunk)
 
 
 def download(
