@@ -43,10 +43,6 @@ __all__ = [
 ]
 
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".webp")
-# Cuboid edges as pairs of corner indices of :func:`yopo.geometry.cuboids.cuboid_corners`
-# (corners enumerate the sign patterns of x, y, z; an edge joins corners differing in one sign).
-PRED_COLOR = (0, 0, 255)  # BGR red: predictions (the paper's figures draw predictions in red)
-GT_COLOR = (0, 200, 0)  # BGR green: ground truth
 
 
 # --------------------------------------------------------------------------- inputs
@@ -389,29 +385,6 @@ def detections_to_json(det: Mapping[str, np.ndarray], categories: CategorySet) -
     return out
 
 
-def _cuboid_edges() -> list[tuple[int, int]]:
-    from .geometry.cuboids import cuboid_corners
-
-    c = np.sign(cuboid_corners(np.ones(3)))
-    return [(i, j) for i in range(8) for j in range(i + 1, 8) if int(np.sum(c[i] != c[j])) == 1]
-
-
-def _draw_cuboid(canvas: np.ndarray, R: np.ndarray, t: np.ndarray, size: np.ndarray, K: np.ndarray,
-                 color: tuple[int, int, int], edges: list[tuple[int, int]]) -> None:
-    from .geometry.cuboids import cuboid_corners, transform_points
-
-    pts = transform_points(cuboid_corners(np.asarray(size, dtype=np.float64)), R, t)
-    if np.any(pts[:, 2] <= 1e-3):  # behind the camera: not drawable
-        return
-    uv = pts @ np.asarray(K).T
-    uv = uv[:, :2] / uv[:, 2:3]
-    if not np.all(np.isfinite(uv)) or np.abs(uv).max() > 1e5:
-        return
-    p = np.round(uv).astype(np.int32)
-    for i, j in edges:
-        cv2.line(canvas, tuple(map(int, p[i])), tuple(map(int, p[j])), color, 2, cv2.LINE_AA)
-
-
 def draw_detections(
     image: np.ndarray,
     det: Mapping[str, np.ndarray],
@@ -421,13 +394,14 @@ def draw_detections(
     gt: Mapping[str, np.ndarray] | None = None,
 ) -> np.ndarray:
     """BGR uint8 copy of an RGB image with predicted cuboids (red, labelled) and optional GT (green)."""
+    from .viz import GT_COLOR, PRED_COLOR, draw_cuboid
+
     canvas = cv2.cvtColor(image, cv2.COLOR_RGB2BGR)
-    edges = _cuboid_edges()
     if gt is not None:
         for R, t, s in zip(gt["R"], gt["t"], gt["size"]):
-            _draw_cuboid(canvas, R, t, s, K, GT_COLOR, edges)
+            draw_cuboid(canvas, R, t, s, K, GT_COLOR, axes=False)
     for k in np.flatnonzero(np.asarray(det["scores"]) >= min_score):
-        _draw_cuboid(canvas, det["R"][k], det["t"][k], det["size"][k], K, PRED_COLOR, edges)
+        draw_cuboid(canvas, det["R"][k], det["t"][k], det["size"][k], K, PRED_COLOR, axes=False)
         x1, y1 = (int(v) for v in np.asarray(det["boxes"][k][:2]).clip(0))
         label = f"{categories.class_name(int(det['class_ids'][k]))} {float(det['scores'][k]):.2f}"
         cv2.putText(canvas, label, (x1, max(12, y1 - 4)), cv2.FONT_HERSHEY_SIMPLEX, 0.45, PRED_COLOR, 1, cv2.LINE_AA)

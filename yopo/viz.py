@@ -16,8 +16,8 @@ from .categories import NOCS, CAMERA_INTRINSICS, REAL_INTRINSICS, CategorySet, i
 from .geometry.cuboids import CUBOID_EDGES, cuboid_corners, transform_points
 from .io import DataError, write_bytes_atomic
 
-PRED_COLOR = (0, 0, 255)  # BGR red
-GT_COLOR = (0, 200, 0)  # BGR green
+PRED_COLOR = (0, 0, 255)  # BGR red: predictions (the paper's figures draw predictions in red)
+GT_COLOR = (0, 200, 0)  # BGR green: ground truth
 AXIS_COLORS = ((0, 0, 255), (0, 255, 0), (255, 0, 0))  # x, y, z in BGR
 
 
@@ -49,20 +49,30 @@ def draw_cuboid(image: np.ndarray, R: np.ndarray, t: np.ndarray, size: np.ndarra
     """Draw one posed cuboid (R, t in the OpenCV camera frame, metres) onto ``image`` in place."""
     import cv2
 
-    corners = transform_points(cuboid_corners(size), R, t)
-    if np.any(corners[:, 2] <= 1e-3):
-        return image  # behind or at the camera: nothing sensible to draw
-    uv = np.round(_project(corners, K)).astype(np.int64)
+    uv = _drawable(transform_points(cuboid_corners(np.asarray(size, dtype=np.float64)), R, t), K)
+    if uv is None:
+        return image
     for a, b in CUBOID_EDGES:
         cv2.line(image, tuple(map(int, uv[a])), tuple(map(int, uv[b])), color, thickness, cv2.LINE_AA)
     if axes:
         ends = np.concatenate([np.zeros((1, 3)), np.diag(np.asarray(size, dtype=np.float64) / 2)])
-        pts = ends @ np.asarray(R).T + np.asarray(t)
-        if np.all(pts[:, 2] > 1e-3):
-            p = np.round(_project(pts, K)).astype(np.int64)
+        p = _drawable(ends @ np.asarray(R).T + np.asarray(t), K)
+        if p is not None:
             for k in range(3):
                 cv2.line(image, tuple(map(int, p[0])), tuple(map(int, p[k + 1])), AXIS_COLORS[k], thickness, cv2.LINE_AA)
     return image
+
+
+def _drawable(points: np.ndarray, K: np.ndarray) -> np.ndarray | None:
+    """Integer pixels of camera-frame ``points``, or None where a line through them cannot be drawn:
+    a point behind or at the camera, or a projection that is not finite or beyond cv2's int range
+    (an unbounded prediction far off the image, e.g. t = 1e9 m, made cv2.line raise)."""
+    if np.any(points[:, 2] <= 1e-3):
+        return None
+    uv = _project(points, K)
+    if not np.all(np.isfinite(uv)) or np.abs(uv).max() > 1e5:
+        return None
+    return np.round(uv).astype(np.int64)
 
 
 def draw_record(image: np.ndarray, record: Mapping[str, Any], K: np.ndarray, score_threshold: float = 0.3,

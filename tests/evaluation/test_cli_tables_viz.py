@@ -176,3 +176,17 @@ def test_evaluate_draws_examples_next_to_metrics(tmp_path):
     out = tmp_path / "res" / "metrics.json"
     assert main(["evaluate", str(tmp_path / "p.npz"), "--out", str(out), "--image-root", str(tmp_path / "img")]) == 0
     assert sorted(p.name for p in (tmp_path / "res" / "metrics_viz").iterdir()) == ["s_0000_cuboids.png", "s_0001_cuboids.png"]
+
+
+@pytest.mark.parametrize("t", [(1e9, 0.0, 0.5), (np.nan, 0.0, 1.0), (0.0, 0.0, -1.0)])
+def test_a_cuboid_that_cannot_be_drawn_is_skipped(t):
+    # an unbounded prediction far off the image (t = 1e9 m) made cv2.line raise; NaN or behind the camera too
+    pytest.importorskip("cv2")
+    from yopo.viz import draw_cuboid, parse_intrinsics
+
+    img = np.zeros((480, 640, 3), np.uint8)
+    draw_cuboid(img, np.eye(3), np.array(t), np.array([0.1, 0.1, 0.1]), parse_intrinsics("real"), (0, 0, 255))
+    assert not img.any()
+    draw_cuboid(img, np.eye(3), np.array([0.0, 0.0, 1.0]), np.array([0.1, 0.1, 0.1]), parse_intrinsics("real"),
+                (0, 0, 255))
+    assert img.any()  # a drawable one is drawn
