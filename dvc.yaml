@@ -24,6 +24,7 @@ stages:
       - yopo/cli.py
       - yopo/commands/prepare.py
       - yopo/commands/download.py
+      - yopo/commands/__init__.py
       - workflow/schemas/params.schema.yaml
       - workflow/rules/data.smk
       - yopo/commands/synth.py
@@ -88,6 +89,7 @@ stages:
       - yopo/cli.py
       - yopo/commands/prepare.py
       - yopo/commands/download.py
+      - yopo/commands/__init__.py
       - workflow/schemas/params.schema.yaml
       - workflow/rules/data.smk
       - workflow/sources.yaml
@@ -111,6 +113,7 @@ stages:
       - yopo/cli.py
       - yopo/commands/prepare.py
       - yopo/commands/download.py
+      - yopo/commands/__init__.py
       - workflow/schemas/params.schema.yaml
       - workflow/rules/data.smk
       - workflow/sources.yaml
@@ -130,6 +133,7 @@ stages:
       - yopo/config.py
       - yopo/cli.py
       - yopo/commands/init.py
+      - yopo/commands/__init__.py
       - workflow/schemas/params.schema.yaml
       - workflow/rules/common.smk
       - workflow/rules/init.smk
