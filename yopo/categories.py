@@ -113,10 +113,18 @@ def scaled_intrinsics(params: tuple[float, float, float, float], width: int, hei
     The image is stretched by (sx, sy) = (width / 640, height / 480) about the pixel *edges*: with
     pixel centres at integer coordinates, the continuous point x maps to sx (x + 0.5) - 0.5, so
     cx' = sx (cx + 0.5) - 0.5 and fx' = sx fx (likewise in y). At 640 x 480 this is the identity,
-    bit for bit (adding and removing 0.5 is exact for the NOCS principal points). The synthetic
-    generator renders with this K (``yopo.data.synthetic.flavour_intrinsics``), so its files at any
-    size read back with the K they were rendered with.
+    bit for bit (adding and removing 0.5 is exact for the NOCS principal points).
     """
     fx, fy, cx, cy = params
     sx, sy = width / float(NOCS_IMAGE_SIZE[0]), height / float(NOCS_IMAGE_SIZE[1])
     return intrinsics_matrix(fx * sx, fy * sy, sx * (cx + 0.5) - 0.5, sy * (cy + 0.5) - 0.5)
+
+
+def dataset_intrinsics(flavour: str, width: int = 640, height: int = 480) -> np.ndarray:
+    """K of a ``width`` x ``height`` image of a REAL (``"real"``) or CAMERA (``"camera"``) dataset:
+    :func:`scaled_intrinsics` of its 640 x 480 intrinsics. The NOCS reader and the synthetic
+    generator both take K from here, so generated files read back with the K they were rendered with."""
+    params = {"real": REAL_INTRINSICS, "camera": CAMERA_INTRINSICS}
+    if flavour not in params:
+        raise ValueError(f"unknown NOCS flavour {flavour!r} (real or camera)")
+    return scaled_intrinsics(params[flavour], width, height)

@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 
 from nocs_fixture import make_split
+from yopo.categories import CAMERA_INTRINSICS, REAL_INTRINSICS, intrinsics_matrix
 from yopo.data.index import load_index
 from yopo.data.nocs import MUG_SPECIAL_SHIFTS, mug_shift, nocs_source, prepare_nocs
 from yopo.geometry.rotations import is_rotation, rotation_angle_deg
@@ -132,7 +133,8 @@ def test_synthetic_poses_recovered_at_another_image_size(synthetic_small_root, t
     assert_index_matches_render(ix, flavour, split, rtol, ttol, width=320, height=240)
     # official data (always 640 x 480) keeps the dataset K exactly
     src = nocs_source(dataset, split)
-    assert np.array_equal(src.intrinsics(640, 480), src.K)
+    dataset_K = intrinsics_matrix(*(REAL_INTRINSICS if src.flavour == "real" else CAMERA_INTRINSICS))
+    assert np.array_equal(src.intrinsics(640, 480), dataset_K)
 
 
 def test_spd_special_mug_shifts():

@@ -32,7 +32,7 @@ The preparation follows SPD (mentian/object-deformnet ``preprocess/pose_data.py`
   CAMERA models, mug-relabelled under ``spd``). We use the mesh vertices, SPD uses 1024
   farthest-point samples of the surface; the difference is sub-millimetre;
 * depth decoding is numpy-2 safe (channels cast to uint16 before ``256 * G + R``);
-* intrinsics: the REAL or CAMERA K, scaled to the colour image's size (:func:`scaled_intrinsics`;
+* intrinsics: the REAL or CAMERA K, scaled to the colour image's size (:func:`yopo.categories.dataset_intrinsics`;
   the identity for the official 640 x 480 images, and right for a resized copy or for synthetic
   data rendered at another size, since the layout stores no K).
 
@@ -60,7 +60,7 @@ from typing import Any, Iterable
 import cv2
 import numpy as np
 
-from ..categories import CAMERA_INTRINSICS, NOCS, NOCS_SYNSETS, REAL_INTRINSICS, intrinsics_matrix, scaled_intrinsics
+from ..categories import NOCS, NOCS_SYNSETS, dataset_intrinsics
 from ..geometry.cuboids import projected_box
 from ..io import DataError, safe_load_pickle
 from .index import IndexBuilder, check_pose
@@ -96,19 +96,14 @@ class NocsSource:
     results: str  # results/nocs_results subfolder for test splits ("real_test" | "val")
     results_prefix: str  # "results_test" | "results_val"
 
-    @property
-    def K(self) -> np.ndarray:
-        """The dataset's intrinsics, which hold for its native 640 x 480 images."""
-        return intrinsics_matrix(*(REAL_INTRINSICS if self.flavour == "real" else CAMERA_INTRINSICS))
-
     def intrinsics(self, width: int, height: int) -> np.ndarray:
-        """K of a ``width`` x ``height`` image of this dataset (:func:`scaled_intrinsics` of :attr:`K`).
+        """K of a ``width`` x ``height`` image of this dataset (:func:`~yopo.categories.dataset_intrinsics`).
 
         The layout stores no intrinsics, so the image size is the only record of a resized copy
         (or of synthetic data rendered at another size); official images are all 640 x 480, for
-        which this is :attr:`K` exactly.
+        which this is the dataset's K exactly.
         """
-        return scaled_intrinsics(REAL_INTRINSICS if self.flavour == "real" else CAMERA_INTRINSICS, width, height)
+        return dataset_intrinsics(self.flavour, width, height)
 
 
 def nocs_source(dataset: str, split: str) -> NocsSource:

@@ -72,7 +72,7 @@ from typing import Any, Callable, Mapping, Sequence
 import cv2
 import numpy as np
 
-from ..categories import CAMERA_INTRINSICS, NOCS, NOCS_SYNSETS, REAL_INTRINSICS, scaled_intrinsics
+from ..categories import NOCS, NOCS_SYNSETS, dataset_intrinsics
 from ..geometry.axis_rotations import rot_x, rot_y, rot_z
 from ..io import ConfigError, atomic_write, clean_stale_temps, make_temp_dir, write_json_atomic, write_text_atomic
 
@@ -1098,11 +1098,11 @@ def render_frame(layout: SceneLayout, frame: int, K: np.ndarray, width: int, hei
 def flavour_intrinsics(flavour: str, width: int = 640, height: int = 480) -> np.ndarray:
     """K of a flavour (REAL or CAMERA intrinsics), scaled if the image is not 640x480.
 
-    The files record no K, so this is the reader's rule (``yopo.categories.scaled_intrinsics``, which
-    derives K from the image size): what is rendered at any size reads back with the same K.
+    The files record no K, so this is the reader's rule (:func:`yopo.categories.dataset_intrinsics`,
+    which derives K from the image size): what is rendered at any size reads back with the same K.
     """
     _check_flavour(flavour)
-    return scaled_intrinsics(REAL_INTRINSICS if flavour == "real" else CAMERA_INTRINSICS, width, height)
+    return dataset_intrinsics(flavour, width, height)
 
 
 def _check_flavour(flavour: str) -> None:
