@@ -209,7 +209,7 @@ def _train_config_json(suite, backbone, variant, stage):
     import json
 
     name = run_variant(suite, backbone, variant)
-    p = apply_variant(config, None if name == "base" else name)
+    p = apply_variant(config, name)
     keep = without_keys({k: p[k] for k in TRAIN_SECTIONS if k in p}, RESUME_FREE_PARAMS)
     if stage == "joint":
         keep.pop("finetune", None)
@@ -259,7 +259,7 @@ def train_indices(wildcards, stage):
 @functools.lru_cache(maxsize=None)
 def backbone_of_variant(variant):
     """The backbone wildcard a named variant trains (its `model.backbone`, after the defaults)."""
-    bb = apply_variant(config, None if variant == "base" else variant)["model"]["backbone"]
+    bb = apply_variant(config, variant)["model"]["backbone"]
     return {"resnet_tiny": "tiny"}.get(bb, bb)
 
 
@@ -386,7 +386,7 @@ def init_variant(backbone):
 def init_source(backbone):
     """Declared source name (or 'scratch') of a backbone wildcard's init."""
     v = init_variant(backbone)
-    m = apply_variant(config, None if v == "base" else v)["model"]
+    m = apply_variant(config, v)["model"]
     src = m["init"]["source"]
     return _default_source(m["backbone"], m["num_feature_levels"]) if src == "auto" else src
 
@@ -416,7 +416,7 @@ def init_args(wildcards, input):
 def _sections_json(variant, sections):
     """The named params sections of ``variant`` (a `run_variant` name) as canonical JSON: a rule's
     rerun trigger for what its command reads."""
-    p = apply_variant(config, None if variant == "base" else variant)
+    p = apply_variant(config, variant)
     return _json.dumps({k: p[k] for k in sections}, sort_keys=True)
 
 
