@@ -6,7 +6,6 @@ import io
 import json
 import math
 
-import pytest
 
 from yopo.train.logging import TrainLogger, defined_or_none, means_by_images_seen, read_train_table
 
