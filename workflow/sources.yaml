@@ -1,10 +1,19 @@
 # Where the dataset archives come from (read by workflow/rules/data.smk and `python -m yopo download --sources`).
 # <group>.archives.<archive>: url, sha256 (null = unknown: the download is then NOT verified, only its size is
-# checked against the server's Content-Length), dest (folder under data/<group>/ the content goes to),
-# strip (drop a single top-level folder of the archive). Archive names are the official ones
-# (shared/reference/nocs_protocol.md §1). No SHA-256 of the official archives is published by their
-# authors and none could be computed here (no internet access): every sha256 below is null. Fill them in
-# after a first trusted download (`sha256sum data/raw/nocs/*.zip`) to make later downloads verified.
+# checked against the server's Content-Length and its zip/tar signature; an HTML page is refused), dest
+# (folder under data/<group>/ the content goes to), strip (drop a single top-level folder of the archive).
+# Archive names are the official ones (shared/reference/nocs_protocol.md §1). No SHA-256 of the official
+# archives is published by their authors and none could be computed here (no internet access): every
+# sha256 below is null. Fill them in after a first trusted download (`sha256sum data/raw/nocs/*.zip`, the
+# 64 hex digits of the first column only) to make later downloads verified.
+# Editing this file re-runs no Snakemake job (it is an ancient() input of data_download/data_extract, so
+# the ~100 GB of archives are not deleted and fetched again). After filling in a sha256, verify an archive
+# already downloaded with
+#   python -m yopo download --sources workflow/sources.yaml --dataset nocs --archive X --out data/raw/nocs/X
+# (a matching file is kept without any download; a mismatching one is downloaded again; for the HouseCat6D
+# archives, which have no url, compare with `sha256sum` instead). After changing a
+# url, delete data/raw/<group>/<archive> by hand; after changing a dest or strip, delete
+# data/<group>/.extracted/<archive>.json; then run Snakemake again.
 # The NOCS archives serve both real275 and camera25 (one shared root data/nocs/, as SPD's data/ folder).
 nocs:
   home: https://github.com/hughw19/NOCS_CVPR2019

@@ -2,18 +2,33 @@
 
 from __future__ import annotations
 
+import argparse
 import hashlib
 import http.server
+import io
 import os
+import json
 import threading
 import zipfile
 
 import pytest
 
-from yopo.data.download import extract, fetch, sha256_file
+from yopo.commands import download as download_cmd
+from yopo.data.download import archive_entry, extract, fetch, sha256_file
 from yopo.io import DataError, UnsafeFileError
 
-PAYLOAD = os.urandom(3 * (1 << 20) + 12345)
+
+
+def _zip_bytes(members: dict[str, bytes]) -> bytes:
+    buf = io.BytesIO()
+    with zipfile.ZipFile(buf, "w", compression=zipfile.ZIP_STORED) as zf:
+        for name, data in members.items():
+            zf.writestr(name, data)
+    return buf.getvalue()
+
+
+# a real zip (downloads of *.zip must carry the zip signature), ~3 MB of incompressible bytes
+PAYLOAD = _zip_bytes({"a/blob.bin": os.urandom(3 * (1 << 20) + 12345)})
 SHA = hashlib.sha256(PAYLOAD).hexdigest()
 
 
@@ -29,10 +44,17 @@ class _Handler(http.server.BaseHTTPRequestHandler):
             self.send_error(404)
             return
         st["requests"].append(self.headers.get("Range"))
+        st.setdefault("if_range", []).append(self.headers.get("If-Range"))
+        if st.get("fail", 0) > 0:  # a transient server error
+            st["fail"] -= 1
+            self.send_error(st.get("fail_code", 503))
+            return
         data = st["payload"]
         start = 0
         rng = self.headers.get("Range")
-        if rng and not st.get("ignore_range"):
+        if_range = self.headers.get("If-Range")
+        # RFC 9110: a Range with an If-Range that no longer matches gets the whole file (200)
+        if rng and not st.get("ignore_range") and (if_range is None or if_range == st.get("etag")):
             start = int(rng.split("=")[1].split("-")[0])
             if start >= len(data):  # RFC 9110: nothing left at that offset
                 self.send_response(416)
@@ -49,6 +71,9 @@ class _Handler(http.server.BaseHTTPRequestHandler):
             st["corrupt"] -= 1
             body = bytes([body[0] ^ 0xFF]) + body[1:]
         self.send_header("Content-Length", str(len(body)))
+        for header, key in (("ETag", "etag"), ("Content-Type", "ctype")):
+            if st.get(key):
+                self.send_header(header, st[key])
         self.end_headers()
         if st.get("truncate", 0) > 0:
             st["truncate"] -= 1
@@ -186,3 +211,104 @@ def test_extract_refuses_unsafe_and_truncated(tmp_path):
     with pytest.raises(DataError):
         extract(good, tmp_path / "d2", marker=tmp_path / "m2.json")
     assert not (tmp_path / "m2.json").exists()
+
+
+# --------------------------------------------------------------------------- unverified downloads (sha256: null)
+
+OLD = _zip_bytes({"a/blob.bin": os.urandom(1 << 20)})  # an earlier version of the remote file
+QUIET = dict(progress=False, log=lambda m: None, backoff=0)
+
+
+def test_a_part_of_an_older_version_is_restarted_not_completed(server, tmp_path):
+    url, st = server
+    st["etag"] = '"v2"'
+    part = tmp_path / "a.zip.part"
+    part.write_bytes(OLD[: len(OLD) // 2])
+    (tmp_path / "a.zip.part.json").write_text(json.dumps({"url": url, "validator": '"v1"'}))
+    out = fetch(url, tmp_path / "a.zip", None, **QUIET)
+    # the resume asked for the version the part holds; the server sent the whole new file
+    assert st["requests"] == [f"bytes={len(OLD) // 2}-"] and st["if_range"] == ['"v1"']
+    assert out.read_bytes() == PAYLOAD and not (tmp_path / "a.zip.part.json").exists()
+
+
+def test_a_part_without_a_stored_validator_restarts_when_no_digest_is_known(server, tmp_path):
+    url, st = server
+    (tmp_path / "a.zip.part").write_bytes(OLD[: len(OLD) // 2])  # e.g. left by an earlier version of yopo
+    out = fetch(url, tmp_path / "a.zip", None, **QUIET)
+    assert st["requests"] == [None] and out.read_bytes() == PAYLOAD
+
+
+def test_an_interrupted_unverified_download_resumes_with_if_range(server, tmp_path):
+    url, st = server
+    st["etag"], st["truncate"] = '"v2"', 1
+    out = fetch(url, tmp_path / "a.zip", None, **QUIET)
+    assert out.read_bytes() == PAYLOAD
+    assert st["requests"][0] is None and st["requests"][1].startswith("bytes=") and st["if_range"] == [None, '"v2"']
+
+
+@pytest.mark.parametrize("ctype", ["text/html", "text/html; charset=utf-8"])
+def test_an_html_reply_is_refused_for_an_archive(server, tmp_path, ctype):
+    # Google Drive answers a scripted download of a large file with a confirmation page
+    url, st = server
+    st["payload"], st["ctype"] = b"<!DOCTYPE html><html>Google Drive can't scan this file</html>", ctype
+    with pytest.raises(DataError, match=r"/a.zip: the server sent an HTML page .*Download it in a browser and "
+                                        r"place it at .*deformnet_eval.zip"):
+        fetch(url, tmp_path / "deformnet_eval.zip", None, **QUIET)
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_a_download_without_the_archive_signature_is_refused(server, tmp_path):
+    url, st = server
+    st["payload"], st["ctype"] = b"<html>quota exceeded</html>", "application/octet-stream"
+    with pytest.raises(DataError, match=r"/a.zip: got an HTML page, not a zip archive; nothing was kept"):
+        fetch(url, tmp_path / "x.zip", None, **QUIET)
+    assert list(tmp_path.iterdir()) == []
+    st["payload"] = b"not an archive " * 200
+    with pytest.raises(DataError, match=r"not a tar archive"):
+        fetch(url, tmp_path / "x.tar.gz", None, **QUIET)
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_an_existing_archive_is_kept_when_the_server_reports_another_size(server, tmp_path):
+    # e.g. deformnet_eval.zip fetched in a browser while the URL now answers with an HTML page
+    url, st = server
+    st["payload"] = b"<!DOCTYPE html><html>Virus scan warning</html>"
+    good = tmp_path / "deformnet_eval.zip"
+    good.write_bytes(OLD)
+    logs = []
+    fetch(url, good, None, progress=False, log=logs.append, backoff=0)
+    assert good.read_bytes() == OLD
+    assert any("warning" in m and str(good) in m and str(len(OLD)) in m and str(len(st["payload"])) in m for m in logs), logs
+    # an existing "archive" that is not one (a saved HTML page) is fetched again
+    st["payload"] = PAYLOAD
+    good.write_bytes(b"<html>login</html>")
+    fetch(url, good, None, **QUIET)
+    assert good.read_bytes() == PAYLOAD
+
+
+def test_a_malformed_sha256_is_refused_before_any_request(server, tmp_path):
+    url, st = server
+    with pytest.raises(DataError, match=r"sha256 '[0-9a-f]{64}  a.zip' is not a SHA-256 digest"):
+        fetch(url, tmp_path / "a.zip", f"{SHA}  a.zip", **QUIET)
+    assert st["requests"] == [] and list(tmp_path.iterdir()) == []
+    sources = {"nocs": {"archives": {"a.zip": {"url": url, "sha256": SHA[:-1]}}}}
+    with pytest.raises(DataError, match=r"sources.yaml: nocs.archives.a.zip: sha256 '[0-9a-f]{63}' is not"):
+        archive_entry(sources, "nocs", "a.zip", "sources.yaml")
+    parser = argparse.ArgumentParser()
+    download_cmd.add_arguments(parser)
+    args = parser.parse_args(["--url", url, "--sha256", "xyz", "--out", str(tmp_path / "a.zip"), "--no-progress"])
+    with pytest.raises(DataError, match=r"--sha256: sha256 'xyz' is not a SHA-256 digest"):
+        download_cmd.run(args)
+    assert st["requests"] == []
+    assert archive_entry({"n": {"archives": {"a.zip": {"url": url, "sha256": SHA.upper()}}}}, "n", "a.zip")["sha256"] == SHA
+
+
+@pytest.mark.parametrize("code", [500, 503, 429])
+def test_server_errors_and_throttling_are_retried(server, tmp_path, code):
+    url, st = server
+    st["fail"], st["fail_code"] = 2, code
+    out = fetch(url, tmp_path / "a.zip", SHA, retries=3, **QUIET)
+    assert out.read_bytes() == PAYLOAD and len(st["requests"]) == 3
+    st["fail"] = 5
+    with pytest.raises(DataError, match=rf"download failed after 1 retries \(.*HTTP {code}"):
+        fetch(url, tmp_path / "b.zip", SHA, retries=1, **QUIET)

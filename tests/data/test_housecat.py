@@ -17,6 +17,11 @@ from yopo.io import DataError
 W, H = 1096, 852
 
 
+def _mask_image(mask: np.ndarray) -> np.ndarray:
+    """HxWx3 instance image: ids in channel 2, values that are no instance id in channels 0 and 1."""
+    return np.stack([mask.astype(np.uint8) * 3 + 50, 255 - mask.astype(np.uint8), mask], -1).astype(np.uint8)
+
+
 def _scene(root, name, K, n_frames=2, seed=0, classes=(2, 4, 9)):
     rng = np.random.default_rng(seed)
     sc = root / name
@@ -36,7 +41,9 @@ def _scene(root, name, K, n_frames=2, seed=0, classes=(2, 4, 9)):
         mask, _, depth = render(objs, K, W, H)
         cv2.imwrite(str(sc / "rgb" / f"{f:06d}.png"), rng.integers(0, 255, (H, W, 3), dtype=np.uint8))
         cv2.imwrite(str(sc / "depth" / f"{f:06d}.png"), depth)
-        cv2.imwrite(str(sc / "instance" / f"{f:06d}.png"), np.stack([mask] * 3, -1))
+        # the ids only in channel 2 (the reader's; OpenCV's R), other values in channels 0 and 1,
+        # so that reading another channel loses every instance
+        cv2.imwrite(str(sc / "instance" / f"{f:06d}.png"), _mask_image(mask))
         lab = {"class_ids": np.array(classes), "instance_ids": np.arange(1, len(classes) + 1),
                "bboxes": np.zeros((len(classes), 4), np.int32), "rotations": np.stack([o.R for o in objs]),
                "translations": np.stack([o.t for o in objs]),
@@ -121,3 +128,34 @@ def test_housecat_bad_input(tmp_path):
     assert not (tmp_path / "idx").exists()
     with pytest.raises(DataError, match="empty split 'test'"):
         prepare_housecat("test", tmp_path, tmp_path / "idx", progress=False)
+
+
+def test_housecat_a_noisy_reflection_is_refused_not_repaired(tmp_path):
+    # a mirrored label within the re-orthonormalisation tolerance: the SVD would return a proper
+    # rotation unrelated to the object (here a 90-degree permutation), so it is an error
+    K = np.array([[910.0, 0, 545], [0, 910, 430], [0, 0, 1]])
+    _scene(tmp_path, "scene01", K, n_frames=1)
+    p = tmp_path / "scene01/labels/000000_label.pkl"
+    lab = pickle.loads(p.read_bytes())
+    R = np.diag([1.0, 1.0, -1.0])
+    R[0, 1] += 5e-3  # |R^T R - I| = 5e-3: inside (1e-3, 1e-2]
+    lab["rotations"][1] = R
+    p.write_bytes(pickle.dumps(lab))
+    with pytest.raises(DataError, match=r"000000_label.pkl: instance 2: rotation has determinant -1.000 \(a reflection"):
+        prepare_housecat("train", tmp_path, tmp_path / "idx", progress=False)
+    assert not (tmp_path / "idx").exists()
+
+
+def test_housecat_a_cuboid_reaching_behind_the_camera_is_an_error_naming_the_label(tmp_path):
+    # centre in front (t_z > 0 passes check_pose) but the near corners behind the image plane:
+    # their projection mirrors through the centre, so no box can be read from it
+    K = np.array([[910.0, 0, 545], [0, 910, 430], [0, 0, 1]])
+    _scene(tmp_path, "scene01", K, n_frames=1)
+    p = tmp_path / "scene01/labels/000000_label.pkl"
+    lab = pickle.loads(p.read_bytes())
+    lab["translations"][0] = [0.0, 0.0, 0.05]
+    lab["gt_scales"][0] = [0.3, 0.3, 0.3]
+    p.write_bytes(pickle.dumps(lab))
+    with pytest.raises(DataError, match=r"000000_label.pkl: instance 1: projected_box: smallest cuboid corner depth z = -0.1573 m"):
+        prepare_housecat("train", tmp_path, tmp_path / "idx", progress=False)
+    assert not (tmp_path / "idx").exists()

@@ -32,7 +32,9 @@ def _frame(root):
     depth = np.where(mask > 0, 1000, 0).astype(np.uint16)
     cv2.imwrite(str(sc / "rgb" / "000000.png"), np.zeros((H, W, 3), np.uint8))
     cv2.imwrite(str(sc / "depth" / "000000.png"), depth)
-    cv2.imwrite(str(sc / "instance" / "000000.png"), np.stack([mask] * 3, -1))
+    # instance ids in channel 2 only (HouseCat6D's, OpenCV's R); channels 0 and 1 hold other ids, so
+    # reading the wrong one finds instance 7 visible or instance 1 everywhere
+    cv2.imwrite(str(sc / "instance" / "000000.png"), np.stack([1 - mask, 7 * mask, mask], -1))
     lab = {"class_ids": np.array([2, 5]), "instance_ids": np.array([1, 7]),
            "rotations": np.stack([np.eye(3), np.eye(3)]),
            "translations": np.array([[0.0, 0.0, 1.0], [0.3, -0.2, 1.0]]),

@@ -30,7 +30,8 @@
 # rebuilt from the archives. The synthetic archives are not tracked (regenerated in seconds).
 #
 # Official data (same rules; the archives come from workflow/sources.yaml; sha256 there are null =
-# unknown, so downloads are size-checked only until you fill them in). Expected counts, from the
+# unknown, so downloads are only checked for size and zip/tar signature until you fill them in;
+# editing sources.yaml re-runs no job, see data_download). Expected counts, from the
 # NOCS paper and SPD's pose_data.py statistics (not re-measured here, no access to the data):
 #   real275_test    2754 images (SPD log "Total images: 2754"); SPD drops 2 instances (< 64 depth px)
 #   real275_train   ~4.3K frames found in 7 scenes (paper)
@@ -80,6 +81,14 @@ SOURCES_FILE = {
     "synthetic_real": "data/synthetic_remote/real/manifest.yaml",
     "synthetic_camera": "data/synthetic_remote/camera/manifest.yaml",
 }
+# Groups whose sources file is workflow/sources.yaml: it is an input of download/extract only as
+# ancient(), i.e. it must exist but editing it (filling in a sha256, say) re-runs nothing. Otherwise
+# Snakemake would delete every downloaded archive (~100 GB of NOCS, the hand-placed HouseCat6D ones)
+# before re-running the downloads. The synthetic manifests keep the mtime rule: they are rewritten
+# together with the archives they describe.
+SOURCES_INPUT = {g: ancient(f) if g in ("nocs", "housecat6d") else f for g, f in SOURCES_FILE.items()}
+
+
 # Extraction markers an index needs, and its `yopo prepare` arguments.
 INDEX_MARKERS = {n: [f"data/{g}/.extracted/{a}.json" for a in arcs] for n, (g, arcs) in INDEX_SOURCES.items()}
 PREPARE_ARGS = {
@@ -91,9 +100,16 @@ PREPARE_ARGS = {
 rule data_download:
     conda:
         "../envs/yopo.yaml"
-    """Fetch one archive: resume with HTTP Range, verify SHA-256 (sources.yaml), rename atomically."""
+    """Fetch one archive: resume with HTTP Range, verify SHA-256 (sources.yaml), rename atomically.
+
+    sources.yaml is an ancient() input: an edit of it re-runs nothing. After filling in a sha256,
+    verify the archives already downloaded with `python -m yopo download --sources
+    workflow/sources.yaml --dataset nocs --archive X --out data/raw/nocs/X` (a matching file is
+    kept without a download; a mismatching one is downloaded again). After changing an entry's
+    url, delete data/raw/<group>/<archive> by hand to download it again.
+    """
     input:
-        sources=lambda wc: SOURCES_FILE[wc.group],
+        sources=lambda wc: SOURCES_INPUT[wc.group],
     output:
         "data/raw/{group}/{archive}",
     log:
@@ -112,10 +128,15 @@ rule data_download:
 rule data_extract:
     conda:
         "../envs/yopo.yaml"
-    """Extract one archive with yopo.io.safe_extract into data/<group>/<dest>; the marker is written last."""
+    """Extract one archive with yopo.io.safe_extract into data/<group>/<dest>; the marker is written last.
+
+    A new archive re-extracts (files of its previous version that it no longer holds are removed);
+    sources.yaml is an ancient() input, so after changing an entry's dest or strip delete
+    data/<group>/.extracted/<archive>.json by hand to extract it again.
+    """
     input:
         archive="data/raw/{group}/{archive}",
-        sources=lambda wc: SOURCES_FILE[wc.group],
+        sources=lambda wc: SOURCES_INPUT[wc.group],
     output:
         "data/{group}/.extracted/{archive}.json",
     log:

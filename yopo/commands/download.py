@@ -4,18 +4,20 @@ from __future__ import annotations
 
 import argparse
 
-from ..data.download import archive_entry, extract, fetch, load_sources, pack_synthetic
+from ..data.download import archive_entry, check_sha256, extract, fetch, load_sources, pack_synthetic
 
 HELP = "Download a dataset archive (resume, SHA-256 check, atomic) or, with --extract, safely extract one."
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--url", help="archive URL (http, https or file://)")
-    parser.add_argument("--sha256", default=None, help="expected SHA-256 (hex); 'null' or omitted: not verified")
+    parser.add_argument("--sha256", default=None,
+                        help="expected SHA-256 (64 hex digits); 'null' or omitted: the sources entry's, else not verified")
     parser.add_argument("--sources", help="sources YAML (workflow/sources.yaml or a synthetic pack manifest)")
     parser.add_argument("--dataset", help="dataset key in --sources (e.g. nocs, housecat6d, synthetic_real)")
     parser.add_argument("--archive", help="archive name in --sources (e.g. real_test.zip)")
-    parser.add_argument("--out", help="where the downloaded archive goes (data/raw/<dataset>/<archive>)")
+    parser.add_argument("--out", help="where the downloaded archive goes (data/raw/<dataset>/<archive>); an existing "
+                        "file there is verified against the SHA-256 and kept if it matches, without a download")
     parser.add_argument("--retries", type=int, default=3, help="resume attempts after an interrupted transfer")
     parser.add_argument("--timeout", type=float, default=60.0, help="socket timeout in seconds")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
@@ -39,7 +41,9 @@ def run(args: argparse.Namespace) -> int:
     if args.sources:
         if not (args.dataset and args.archive):
             raise SystemExit("--sources needs --dataset and --archive")
-        entry = archive_entry(load_sources(args.sources), args.dataset, args.archive, args.sources)
+        # extraction needs no URL: the HouseCat6D archives (url: null) are placed by hand
+        entry = archive_entry(load_sources(args.sources), args.dataset, args.archive, args.sources,
+                              need_url=not args.extract)
     if args.extract:
         if not args.dest:
             raise SystemExit("--extract needs --dest")
@@ -49,7 +53,8 @@ def run(args: argparse.Namespace) -> int:
         print(f"{args.extract}: {info['files']} files extracted into {info['dest']}")
         return 0
     url = args.url or entry.get("url")
-    sha = args.sha256 if args.sha256 not in (None, "", "null", "None") else entry.get("sha256")
+    given = args.sha256 not in (None, "", "null", "None")
+    sha = check_sha256(args.sha256, "--sha256") if given else entry.get("sha256")
     if not url or not args.out:
         raise SystemExit("download needs --url (or --sources/--dataset/--archive) and --out")
     fetch(url, args.out, sha, retries=args.retries, timeout=args.timeout, progress=not args.no_progress)

@@ -24,7 +24,8 @@ dropping it would raise the IoU mAPs. Such an instance takes the projected box, 
 image, as its direct box, and is counted in the report's ``notes``. Classes 1..10 in
 HouseCat6D order; symmetric: bottle, can, glass; handle visibility is 1 (as in its evaluation).
 A rotation within 1e-2 of orthonormal is re-orthonormalised by SVD (counted in the report);
-a worse one, a NaN, an unknown class or a label/mask mismatch is a DataError naming the file.
+a worse one, a reflection (det <= 0, also a nearly orthonormal one), a NaN, an unknown class or
+a label/mask mismatch is a DataError naming the file.
 """
 
 from __future__ import annotations
@@ -98,8 +99,16 @@ def list_housecat_frames(root: Path, split: str) -> list[str]:
 
 
 def _orthonormal(R: np.ndarray, where: str, notes: Counter) -> np.ndarray:
+    """``R``, re-orthonormalised by SVD when within 1e-2 of orthonormal (counted in ``notes``).
+
+    A reflection (det <= 0) is refused first: the SVD with det forced to +1 would turn a slightly
+    noisy mirrored label into a proper rotation that has nothing to do with the object's pose.
+    """
     if not np.isfinite(R).all():
         raise DataError(f"{where}: rotation contains NaN/inf")
+    det = float(np.linalg.det(R))
+    if det <= 0:
+        raise DataError(f"{where}: rotation has determinant {det:.3f} (a reflection, not a rotation)")
     err = np.abs(R.T @ R - np.eye(3)).max()
     if err > 1e-3 and err <= 1e-2:
         U, _, Vt = np.linalg.svd(R)
@@ -159,7 +168,10 @@ def process_housecat_frame(frame: str, root: Path, prep: dict[str, Any], intrins
             continue
         R = _orthonormal(Rs[k], where, notes)
         check_pose(R, ts[k], sizes[k], where)
-        box_projected = projected_box(R, ts[k], sizes[k], K) + 0.5
+        try:
+            box_projected = projected_box(R, ts[k], sizes[k], K) + 0.5
+        except ValueError as exc:  # a cuboid corner behind the camera: the label's pose is wrong
+            raise DataError(f"{where}: {exc}") from exc
         if unseen is None:
             box = np.array(_mask_box(inst_mask), dtype=np.float64)
         else:
