@@ -20,7 +20,8 @@ With ``train.ema.enabled`` the curve and ``model.pt`` are the EMA weights; the r
 same run (``checkpoints/last.pt``) are then evaluated too and reported as ``raw_end`` (the
 targets are checked on the curve).
 Exit code 0 when every target the budget reaches is met (a 60-minute run: both horizons' targets;
-a 20-minute run: the 20-minute ones), 1 otherwise (the figures are printed either way).
+a 20-minute run: the 20-minute ones; a shorter run reaches none, so 0), 1 otherwise (the figures
+are printed either way). A horizon reads the last evaluation at most ``HORIZON_SLACK_MIN`` past it.
 """
 
 from __future__ import annotations
@@ -31,16 +32,20 @@ from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
 TARGETS = {20.0: {"iou25": 35.0, "10cm": 50.0}, 60.0: {"iou25": 50.0, "10cm": 60.0}}
+#: How far past a horizon its evaluation may lie: the run's last evaluation (at its final step)
+#: is logged a few seconds after the budget it ends, e.g. at 20.02 minutes of a 20-minute run.
+HORIZON_SLACK_MIN = 0.5
 SHOWN = ("iou25", "iou50", "10cm", "10deg10cm", "5deg5cm")
 
 
 def curve_report(rows: list[dict], budget: float) -> dict:
-    """Targets check: for each target horizon, the last evaluation at or before it."""
+    """Targets check: for each target horizon within ``budget``, the last evaluation at or before
+    it (up to :data:`HORIZON_SLACK_MIN` after it)."""
     checks = {}
     for horizon, want in TARGETS.items():
         if horizon > budget + 1e-6:
             continue
-        within = [r for r in rows if float(r["minutes"]) <= horizon + 0.5]
+        within = [r for r in rows if float(r["minutes"]) <= horizon + HORIZON_SLACK_MIN]
         if not within:
             checks[f"{horizon:g}min"] = {"reached": None, "targets": want, "met": False}
             continue
@@ -101,7 +106,9 @@ def main(argv=None) -> int:
                          "params: a paired ablation from that step (yopo.train.stage.run_training)")
     ap.add_argument("--keep-epochs", action="store_true",
                     help="keep the variant's epochs and lr drops (with train.budget_schedule the drops then fall at "
-                         "the same fractions of the time budget); default: 1000 epochs without drops")
+                         "the same fractions of the time budget); default: 1000 epochs without drops, with "
+                         "train.pose_loss_scale_before_drop=1.0 (full pose weight throughout, as the shipped model "
+                         "has after its drop)")
     a = ap.parse_args(argv)
     sys.path.insert(0, str(REPO))
     from yopo.config import load_params
@@ -111,8 +118,10 @@ def main(argv=None) -> int:
 
     overrides = [f"train.max_minutes={a.minutes}", f"train.eval_every_steps={a.eval_every_steps}", *a.overrides]
     if not a.keep_epochs:
-        # enough epochs that the budget, not the epoch count, ends the run (and no lr drop)
-        overrides = ["train.epochs=1000", "train.lr_drop_epochs=[]", *overrides]
+        # enough epochs that the budget, not the epoch count, ends the run (and no lr drop); without a
+        # drop the variant's pose scale before it would hold for the whole run (the settings warn)
+        overrides = ["train.epochs=1000", "train.lr_drop_epochs=[]", "train.pose_loss_scale_before_drop=1.0",
+                     *overrides]
     if a.eval_max_images:
         overrides.append(f"train.eval_max_images={a.eval_max_images}")
     params = load_params(a.params, variant=a.variant, overrides=overrides)
@@ -126,6 +135,8 @@ def main(argv=None) -> int:
     checks = curve_report(rows, a.minutes)
     for name, c in checks.items():
         print("  " + format_check(name, c))
+    if not checks:
+        print(f"  no target horizon ({', '.join(f'{h:g} min' for h in TARGETS)}) within the {a.minutes:g}-minute budget")
     report = {"variant": a.variant, "minutes_budget": a.minutes, "steps": res.global_step, "epochs": res.epochs_done,
               "curve": rows, "targets": checks, "overrides": overrides}
     if params["train"]["ema"]["enabled"]:
@@ -133,7 +144,7 @@ def main(argv=None) -> int:
         print(f"  raw (non-EMA) weights at step {raw['step']}: " + "  ".join(f"{k} {raw.get(k, float('nan')):.1f}" for k in SHOWN))
         report["raw_end"] = raw
     write_json_atomic(Path(a.out) / "learning_curve.json", report)
-    return 0 if all(c["met"] for c in checks.values()) and checks else 1
+    return 0 if all(c["met"] for c in checks.values()) else 1
 
 
 if __name__ == "__main__":

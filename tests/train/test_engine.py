@@ -251,7 +251,8 @@ def test_cli_trains_tiny_yopo_end_to_end(tmp_path, tiny_index, capsys):
     args = ["train", "--variant", "tiny", "--train-index", str(tiny_index["train"]), "--val-index",
             str(tiny_index["test"]), "--out", str(run), "--set", "train.epochs=1", "--set", "train.input_size=[160, 120]",
             "--set", "train.batch_size_per_gpu=2", "--set", "train.global_batch_size=2", "--set", "train.log_every_steps=1",
-            "--set", "data.loader.num_workers=0", "--set", "train.warmup_steps=0"]
+            "--set", "data.loader.num_workers=0", "--set", "train.warmup_steps=0",
+            "--set", "train.pose_loss_scale_before_drop=1.0"]  # one epoch: tiny's lr drop is never reached
     assert main(args) == 0
     out = capsys.readouterr().out
     assert "2 steps" in out and "[eval]" in out

@@ -60,3 +60,22 @@ def test_targets_read_the_last_evaluation_within_each_horizon(bench):
     assert list(bench.curve_report(rows, budget=20)) == ["20min"]  # no 60-minute check in a 20-minute run
     early = bench.curve_report([{"minutes": "25", "step": "10", "iou25": "1", "10cm": "1"}], budget=20)
     assert bench.format_check("20min", early["20min"]) == "target 20min: no held-out evaluation within it -> NOT MET"
+
+
+@pytest.mark.parametrize("minutes, iou25, code", [(10, 1.0, 0), (20, 1.0, 1), (20, 40.0, 0)])
+def test_exit_code_is_0_when_every_reached_target_is_met(bench, monkeypatch, tmp_path, capsys, minutes, iou25, code):
+    # a budget short of every horizon reaches no target: 0, with a line saying so (not a failure)
+    import types
+
+    import yopo.train.logging as train_logging
+    import yopo.train.stage as stage
+
+    monkeypatch.setattr(stage, "run_training", lambda *a, **k: types.SimpleNamespace(global_step=10, epochs_done=1))
+    rows = [{"minutes": str(minutes), "step": "10", "iou25": str(iou25), "iou50": "0", "10cm": "60",
+             "10deg10cm": "0", "5deg5cm": "0"}]
+    monkeypatch.setattr(train_logging, "read_eval_table", lambda out: rows)
+    monkeypatch.setattr(bench, "raw_end_reading", lambda *a: {"step": 10})
+    got = bench.main(["--train-index", "I", "--val-index", "V", "--out", str(tmp_path / "o"), "--minutes", str(minutes)])
+    assert got == code
+    out = capsys.readouterr().out
+    assert ("no target horizon (20 min, 60 min) within the 10-minute budget" in out) == (minutes == 10)

@@ -64,7 +64,8 @@ def test_one_epoch_stage_builds_its_dataset_without_the_cache(monkeypatch, tmp_p
 
     monkeypatch.setattr(dataset_mod, "build_dataset", record)
     section = "finetune" if finetune else "train"
-    p = load_params(variant="tiny", overrides=[f"{section}.epochs={epochs}"])
+    # full pose weight: a one-epoch joint stage never reaches tiny's lr drop (its pose scale would be refused)
+    p = load_params(variant="tiny", overrides=[f"{section}.epochs={epochs}", "train.pose_loss_scale_before_drop=1.0"])
     with pytest.raises(Built) as got:
         run_training(p, ["unused_index"], tmp_path / "run", init=tmp_path / "init.pt" if finetune else None,
                      finetune=finetune, device="cpu")

@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import contextlib
 import math
+import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -24,7 +25,7 @@ import torch
 from torch import nn
 from torch.utils.data import DataLoader, Dataset
 
-from ..io import ConfigError, YopoError, clean_stale_temps, copy_file_atomic, write_json_atomic
+from ..io import ConfigError, DataError, YopoError, clean_stale_temps, copy_file_atomic, read_json, write_json_atomic
 from . import checkpoint as ckpt_mod
 from .checkpoint import CheckpointError, capture_rng_state, restore_rng_state, unwrap_model
 from .distributed import (DistInfo, ResumableDistributedSampler, SeededSampleDataset, all_reduce_sum, any_rank, max_over_ranks,
@@ -166,7 +167,11 @@ class Trainer:
         self.step_in_epoch = 0
         self.elapsed_before = 0.0
         self.last_eval: dict[str, Any] = {}
-        self._evaluated_at = -1
+        self._evaluated_at = -1  # the global step of the last held-out evaluation (-1: none yet)
+        # (global_step, _evaluated_at) of the checkpoint load() read from this run's folder under the
+        # same params (None: fresh, a branch, or other free params): while the state is still that one
+        # (nothing trained or evaluated since), last.pt and model.pt need not be written again
+        self._loaded_state: tuple[int, int] | None = None
         self.eval_seconds = self.eval_cpu_seconds = self.cpu_before = 0.0
         self._resume_rng: dict[str, Any] | None = None
         self._start_word = "resuming"  # the first log line's word for a loaded run ("continuing the branch")
@@ -223,8 +228,15 @@ class Trainer:
     def load(self, path: str | Path, checkpoint: Mapping[str, Any] | None = None, branch: bool = False) -> None:
         """Restore a checkpoint written by :meth:`save` (call before :meth:`fit`); ``checkpoint`` is
         its content when the caller has already loaded it. ``branch``: the checkpoint is another run's
-        and this run may have other params (a paired ablation from that step); the schedule's
-        settings and the global batch must still be the same."""
+        and this run may have other params (a paired ablation from that step).
+
+        Refused (:class:`CheckpointError`), for a branch too: another ``train.global_batch_size``,
+        ``epochs``, ``lr``, ``lr_backbone``, ``lr_schedule``, ``lr_drop_epochs`` or ``seed``; without
+        ``branch`` also any other change of the run's params. A branch may change the other schedule
+        settings on purpose (e.g. ``train.lr_gamma`` at the drop as a paired ablation), and also
+        ``warmup_steps``, ``min_lr_ratio``, ``budget_schedule``, the pose-loss schedule
+        (``pose_loss_*``) or, with another training set, the steps per epoch: each of these whose
+        value differs from the checkpoint's is named in one warning line."""
         # this run's leftovers only, and only those of dead writers: a branch's checkpoint lies in
         # another run's folder, and a second process writing here would lose its unfinished file
         clean_stale_temps(self.checkpoint_path.parent, recursive=False)
@@ -244,6 +256,11 @@ class Trainer:
             diff = ckpt_mod.resume_params_differences(ck.get("extra") or {}, self.extra_state)
             if diff:
                 raise ckpt_mod.params_changed_error(path, diff)
+        changed = self._schedule_differences(ck)
+        if changed and self.dist.is_main:
+            print(f"warning: {path}: schedule settings differ from the checkpoint's (saved -> now): "
+                  + ", ".join(f"{k} {a!r} -> {b!r}" for k, a, b in changed), file=self.log_stream or sys.stdout,
+                  flush=True)
         unwrap_model(self.model).load_state_dict(ck["model"])
         self.optimizer.load_state_dict(ck["optimizer"])
         self.scaler.load_state_dict(ck["scaler"])
@@ -259,6 +276,12 @@ class Trainer:
         self.elapsed_before = float(prog.get("elapsed_seconds", 0.0))
         self.cpu_before = float(prog.get("cpu_seconds", 0.0))
         self.last_eval = dict(ck.get("last_eval") or {})
+        # a resumed budget-stopped run stops before its first step: it must not evaluate that step again
+        self._evaluated_at = int(self.last_eval.get("step", -1))
+        # a branch's checkpoint lies in another run's folder, so this run still writes its own files;
+        # so does a resume under other free params (RESUME_FREE_PARAMS), whose files record them
+        same = not branch and ck.get("extra") == self.extra_state and ck.get("settings") == self.s.to_dict()
+        self._loaded_state = (self.global_step, self._evaluated_at) if same else None
         rngs = ck["rng"]
         if len(rngs) == self.dist.world_size:
             self._resume_rng = rngs[self.dist.rank]
@@ -267,6 +290,27 @@ class Trainer:
             torch.manual_seed(self.s.seed + 1000003 * self.global_step + self.dist.rank)
         self.schedule.apply(self.optimizer, self.global_step)
         self._start_word = "continuing the branch" if branch else "resuming"
+
+    # scheduler state key -> the setting it comes from (for the warning of load())
+    _SCHEDULER_KEYS = {"kind": "train.lr_schedule", "steps_per_epoch": "steps_per_epoch (training set / global batch)",
+                       "total_steps": "total_steps", "drop_epochs": "train.lr_drop_epochs", "gamma": "train.lr_gamma",
+                       "warmup_steps": "train.warmup_steps", "min_lr_ratio": "train.min_lr_ratio"}
+    _SCHEDULE_SETTINGS = ("budget_schedule", "pose_loss_warmup_steps", "pose_loss_warmup_start",
+                          "pose_loss_scale_before_drop")
+
+    def _schedule_differences(self, ck: Mapping[str, Any]) -> list[tuple[str, Any, Any]]:
+        """``(setting, saved, now)`` for each lr-schedule (the saved scheduler state against this
+        run's) and budget / pose-loss schedule setting whose value differs from the checkpoint's."""
+        out = []
+        saved, now = ck.get("scheduler") or {}, self.schedule.state_dict()
+        for key, name in self._SCHEDULER_KEYS.items():
+            if key in saved and saved[key] != now[key]:
+                out.append((name, saved[key], now[key]))
+        saved_settings, now_settings = ck.get("settings") or {}, self.s.to_dict()
+        for key in self._SCHEDULE_SETTINGS:
+            if key in saved_settings and saved_settings[key] != now_settings[key]:
+                out.append((f"train.{key}", saved_settings[key], now_settings[key]))
+        return out
 
     # ------------------------------------------------------------------ the loop
     def _loader(self, epoch: int, start_step: int) -> DataLoader:
@@ -430,7 +474,6 @@ class Trainer:
         if self._resume_rng is not None:
             restore_rng_state(self._resume_rng)
             self._resume_rng = None
-        self._evaluated_at = -1
         stopped = False
         try:
             while self.epoch < s.epochs and not stopped:
@@ -477,8 +520,13 @@ class Trainer:
                 if stopped:
                     logger.info(f"time budget train.max_minutes={s.max_minutes} reached at step {self.global_step} "
                                 f"of {self.total_steps} (epoch {epoch + 1}); finishing with an evaluation")
-                    self._evaluate(logger, epoch)
-                    self.save(elapsed())
+                    logger.flush_window()  # the steps since the last train.tsv row
+                    self._evaluate(logger, epoch)  # not again when the step has its evaluation
+                    # a resumed run that stopped at once keeps its checkpoint if that already records the
+                    # budget as spent (a resume of it stops at once again); the values are the same on every rank
+                    if ((self.global_step, self._evaluated_at) != self._loaded_state
+                            or self.elapsed_before <= 60.0 * s.max_minutes):
+                        self.save(elapsed())
                     break
                 self.epoch += 1
                 self.step_in_epoch = 0
@@ -492,10 +540,23 @@ class Trainer:
         return TrainResult(self.run_dir, self.global_step, epochs_done, elapsed() / 60.0, stopped,
                            dict(self.last_eval), model_path)
 
+    def _final_is_current(self) -> bool:
+        """A resumed run that neither trained nor evaluated, whose ``model.pt`` an earlier process
+        already wrote at this step (``train_summary.json``, written after it, says so)."""
+        if (self.global_step, self._evaluated_at) != self._loaded_state or not (self.run_dir / "model.pt").is_file():
+            return False
+        try:
+            summary = read_json(self.run_dir / "train_summary.json")
+        except DataError:  # missing or torn by hand: write it again
+            return False
+        return (summary.get("global_step") == self.global_step
+                and (summary.get("last_eval") or {}).get("step") == self.last_eval.get("step"))
+
     def _write_final(self, elapsed: float) -> Path | None:
-        """``model.pt``: the inference weights (EMA when enabled) with the run's summary."""
+        """``model.pt``: the inference weights (EMA when enabled) with the run's summary (kept as it is
+        when :meth:`_final_is_current`)."""
         path = self.run_dir / "model.pt"
-        if self.dist.is_main:
+        if self.dist.is_main and not self._final_is_current():
             payload = {"format": "yopo-model", "version": 1, "model": self.eval_model().state_dict(),
                        "ema": self.ema is not None, "global_step": self.global_step,
                        "epochs_done": self.epoch + self.step_in_epoch / self.steps_per_epoch,

@@ -2,8 +2,9 @@
 
 from __future__ import annotations
 
+import contextlib
 from pathlib import Path
-from typing import Any, Callable, Mapping
+from typing import Any, Callable, Iterator, Mapping
 
 import torch
 from torch import nn
@@ -14,11 +15,25 @@ from ..postprocess import PostprocessOptions
 __all__ = ["HeldOutEvaluator", "held_out_evaluator"]
 
 
+@contextlib.contextmanager
+def _inference(model: nn.Module) -> Iterator[None]:
+    """``model`` in eval mode without gradients for the block, then in its previous mode again
+    (the trainer hands over the model it goes on training)."""
+    was_training = model.training
+    model.eval()
+    try:
+        with torch.no_grad():
+            yield
+    finally:
+        model.train(was_training)
+
+
 class HeldOutEvaluator:
     """``eval_fn`` for :class:`Trainer`: predictions on a held-out dataset -> the evaluation metrics.
 
-    Runs the model in eval mode on the first ``max_images`` images (all when None) of ``dataset``
-    (a ``YopoDataset`` with ``train=False``), post-processes with ``yopo.postprocess`` (``options``:
+    Runs the model in eval mode without gradients (its mode is restored afterwards) on the first
+    ``max_images`` images (all when None) of ``dataset`` (a ``YopoDataset`` with ``train=False``),
+    post-processes with ``yopo.postprocess`` (``options``:
     ``top_n``, ``score_threshold``, selection and NMS of ``params['evaluation']``, see
     :class:`yopo.postprocess.PostprocessOptions`), and evaluates with ``yopo.evaluation.evaluate``
     under ``protocol``. Returns the mean metrics in percent with lower-case keys (``iou25``,
@@ -40,20 +55,25 @@ class HeldOutEvaluator:
         self.predictions_dir = Path(predictions_dir) if predictions_dir else None
 
     def predict_records(self, model: nn.Module) -> list[dict[str, Any]]:
+        """The post-processed prediction records of the selected images (the model in eval mode
+        without gradients, then in its previous mode again)."""
         from ..postprocess import postprocess, to_prediction_records
 
         records: list[dict[str, Any]] = []
-        for i in range(0, len(self.indices), self.batch_size):
-            images, masks, targets = self.collate_fn([self.dataset[j] for j in self.indices[i:i + self.batch_size]])
-            images, masks = images.to(self.device), masks.to(self.device)
-            intrinsics = torch.stack([t["K"] for t in targets]).to(self.device, images.dtype)
-            sizes = torch.stack([t["size_hw"] for t in targets]).to(self.device)
-            outputs = model(images, masks, intrinsics, sizes)
-            dets = postprocess(outputs, sizes.cpu(), **self.options.kwargs())
-            records.extend(to_prediction_records(dets, targets))
+        with _inference(model):
+            for i in range(0, len(self.indices), self.batch_size):
+                images, masks, targets = self.collate_fn([self.dataset[j] for j in self.indices[i:i + self.batch_size]])
+                images, masks = images.to(self.device), masks.to(self.device)
+                intrinsics = torch.stack([t["K"] for t in targets]).to(self.device, images.dtype)
+                sizes = torch.stack([t["size_hw"] for t in targets]).to(self.device)
+                outputs = model(images, masks, intrinsics, sizes)
+                dets = postprocess(outputs, sizes.cpu(), **self.options.kwargs())
+                records.extend(to_prediction_records(dets, targets))
         return records
 
     def __call__(self, model: nn.Module, step: int, epoch: int) -> dict[str, float]:
+        """The metrics of ``model`` at ``step`` / ``epoch`` (see the class; eval mode and no
+        gradients through :meth:`predict_records`)."""
         from ..evaluation import evaluate, write_predictions
 
         records = self.predict_records(model)

@@ -3,19 +3,24 @@
 Files under the run folder (all rewritten atomically, so a reader never sees a torn row):
 
 ``metrics/train.tsv``
-    one row every ``train.log_every_steps`` optimizer steps: ``step, epoch, minutes, lr,
-    lr_backbone, loss`` (the weighted total), every unweighted loss term the criterion
-    returns, ``grad_norm`` (before clipping) and ``images_per_s``.
+    one row every ``train.log_every_steps`` optimizer steps, at the last step, and at the step
+    where the time budget stops a run (:meth:`TrainLogger.flush_window`): ``step, epoch, minutes,
+    lr, lr_backbone, loss`` (the weighted total), ``cpu_minutes``, the unweighted loss terms the
+    step function returns and keeps for the logs (for YOPO the final decoder layer's terms whose
+    weight is not 0: :class:`yopo.train.step.YopoStep` and its ``log_filter``), ``grad_norm``
+    (before clipping) and ``images_per_s``; the losses and ``grad_norm`` are means over the steps
+    since the previous row, the lr is the last step's.
 ``metrics/eval.tsv``
-    one row per held-out evaluation: ``step, epoch, minutes`` and the evaluation metrics
-    (e.g. ``iou25, iou50, 5deg5cm, 10cm, 10deg10cm`` as mAP in percent).
+    one row per held-out evaluation: ``step, epoch, minutes, cpu_minutes``, the evaluation metrics
+    (e.g. ``iou25, iou50, 5deg5cm, 10cm, 10deg10cm`` as mAP in percent) and ``eval_images``.
 ``metrics.json``
     the latest values (train loss, last evaluation, step, epoch, minutes): ``dvc metrics show``.
 
 ``dvc plots show metrics/train.tsv -x step -y loss`` draws the loss curve (any column works
 with ``-y``); a ``plots:`` entry in dvc.yaml makes it part of ``dvc plots show`` /
 ``dvc plots diff``. dvclive, when installed and enabled (``train.dvclive: true``), logs the same
-values under ``<run>/dvclive`` with ``Live(dvcyaml=False)`` so it never rewrites dvc.yaml.
+values under ``<run>/dvclive`` with ``Live(dvcyaml=False)`` so it never rewrites dvc.yaml, at
+dvclive step = the optimizer step (also after a resume).
 
 On a terminal the progress is a tqdm bar; otherwise (Snakemake log files, SLURM) it is a
 plain line every ``log_every_steps`` with the loss terms, learning rate, images/s and ETA.
@@ -125,6 +130,7 @@ class TrainLogger:
         self._window_images = 0
         self._window_sums: dict[str, float] = {}
         self._window_n = 0
+        self._window_last: tuple[int, int, int, float, float | None] | None = None  # the window's last step
         self.last_row: dict[str, Any] = {}
         self.last_eval: dict[str, Any] = {}
         self._bar = None
@@ -137,6 +143,8 @@ class TrainLogger:
         self.eval_table.truncate_after(start_step)
         if self.eval_table.rows:
             self.last_eval = dict(self.eval_table.rows[-1])
+        if self.train_table.rows:  # metrics.json keeps its train section until the next row
+            self.last_row = {k: _num(v) for k, v in self.train_table.rows[-1].items()}
         is_tty = hasattr(self.stream, "isatty") and self.stream.isatty()
         if use_tqdm if use_tqdm is not None else is_tty:
             try:
@@ -195,10 +203,23 @@ class TrainLogger:
             self._window_sums[k] = self._window_sums.get(k, 0.0) + float(v)
         if grad_norm is not None:
             self._window_sums["grad_norm"] = self._window_sums.get("grad_norm", 0.0) + float(grad_norm)
+        self._window_last = (step, epoch, num_epochs, lr, lr_backbone)
         if self._bar is not None:
             self._bar.update(1)
         if step % self.log_every and step != self.total_steps:
             return
+        self._write_row(step, epoch, num_epochs, lr, lr_backbone)
+
+    def flush_window(self) -> None:
+        """Write the row of the steps recorded since the last row (a run stopped by its time budget
+        between two ``log_every`` steps), at the last recorded step; nothing when that step already
+        has its row."""
+        if not self.enabled or self._window_n == 0 or self._window_last is None:
+            return
+        self._write_row(*self._window_last)
+
+    def _write_row(self, step: int, epoch: int, num_epochs: int, lr: float, lr_backbone: float | None) -> None:
+        """The row (file, summary, dvclive, printed line) of the current window, which it then empties."""
         now = self._seconds()
         dt = max(now - self._window_t, 1e-9)
         ips = self._window_images / dt
@@ -219,6 +240,9 @@ class TrainLogger:
         self.last_row = row
         self._write_summary(step, epoch)
         if self._live is not None:
+            # the optimizer step, not dvclive's own counter (one per row, restarted or continued on
+            # resume): its step axis then matches train.tsv's
+            self._live.step = step
             for k, v in row.items():
                 if k not in ("step", "epoch") and v is not None:
                     self._live.log_metric(f"train/{k}", v)
@@ -250,6 +274,7 @@ class TrainLogger:
         self.last_eval = row
         self._write_summary(step, epoch)
         if self._live is not None:
+            self._live.step = step  # as for the train rows
             for k, v in row.items():
                 if k not in ("step", "epoch") and v is not None:
                     self._live.log_metric(f"eval/{k}", v)

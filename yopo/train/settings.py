@@ -8,6 +8,8 @@ derived (:func:`derive_accumulation`) and a global batch that is not a multiple 
 
 from __future__ import annotations
 
+import warnings
+
 from dataclasses import asdict, dataclass
 from typing import Any, Mapping, Sequence
 
@@ -50,7 +52,7 @@ class TrainSettings:
     budget_schedule: bool = False           # the lr schedule also advances with the time budget (see LRSchedule.factor)
     pose_loss_warmup_steps: int = 0         # pose loss weights ramp linearly from 0 to 1 over these steps (0: off)
     pose_loss_warmup_start: int = 0         # ... after this many detection-only steps (pose weights 0 until then)
-    pose_loss_scale_before_drop: float = 1.0  # pose weights x this until the first lr drop (step schedule)
+    pose_loss_scale_before_drop: float = 1.0  # pose weights x this until the first lr drop (step / wsd, a drop epoch < epochs)
     find_unused_parameters: bool = False
     dvclive: bool = False
 
@@ -109,6 +111,14 @@ def settings_from_params(params: Mapping[str, Any], finetune: bool = False) -> T
         raise ConfigError(f"train.pose_loss_scale_before_drop={s.pose_loss_scale_before_drop}: it applies until the "
                           f"first lr drop, which train.lr_schedule={s.lr_schedule!r} does not have; use "
                           "lr_schedule: step or wsd, or set it to 1.0")
+    if s.pose_loss_scale_before_drop != 1.0 and not any(int(e) < s.epochs for e in s.lr_drop_epochs):
+        # Well defined (the scale then holds for the whole run) and handy for short trial runs of a
+        # variant, so a warning, not an error: but it is rarely what a variant with a scale meant.
+        warnings.warn(f"train.pose_loss_scale_before_drop={s.pose_loss_scale_before_drop} applies until the first "
+                      f"lr drop, and train.lr_drop_epochs={list(s.lr_drop_epochs)} has none below "
+                      f"train.epochs={s.epochs} (train.lr_schedule={s.lr_schedule!r}): the pose loss weights stay "
+                      f"x{s.pose_loss_scale_before_drop} for the whole run (set it to 1.0 for full weight)",
+                      UserWarning, stacklevel=2)
     return s
 
 

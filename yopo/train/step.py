@@ -39,9 +39,9 @@ class YopoStep:
     ``yopo.data.dataset.collate_fn`` -> ``model(images, masks, K, image_sizes, targets)`` ->
     ``SetCriterion`` -> Eq. (L_total) summed over stages (``yopo.train.losses.total_loss``).
 
-    Returns ``(total, terms)``: every weighted, unweighted loss term of the criterion (final layer,
-    auxiliary layers ``_i``, proposals ``_interm``, denoising ``_dn*``), all checked for finiteness;
-    :meth:`log_filter` keeps the final-layer terms for the logs (the other stages would add ~40
+    Returns ``(total, terms)``: every loss term of the criterion whose weight is not 0, unweighted
+    (final layer, auxiliary layers ``_i``, proposals ``_interm``, denoising ``_dn*``), all checked for
+    finiteness; :meth:`log_filter` keeps the final-layer terms for the logs (the other stages would add ~40
     columns; ``yopo.train.losses.split_by_stage`` regroups them when needed).
     """
 
