@@ -13,7 +13,7 @@ else
 TORCH_CPU ?= "torch==2.13.0+cpu" --extra-index-url https://download.pytorch.org/whl/cpu
 endif
 
-.PHONY: demo test test-all lint bench clean-results install
+.PHONY: demo test test-all lint clean-results install
 
 install: $(STAMP)
 

@@ -540,9 +540,14 @@ stages:
       - workflow
       - yopo
     params:
+      # what the bench rule reads (workflow/rules/bench.smk, bench_config in common.smk): the
+      # network (model), its timed post-processing (the whole evaluation section, as Snakemake
+      # tracks it), the timing settings and each backbone's variant
       - model
-      - evaluation.top_n
+      - evaluation
       - workflow.bench
+      - workflow.backbones.r50.variant
+      - workflow.backbones.swinl.variant
       - variants.swinl
     outs:
       - tables/inference_time.md

@@ -33,7 +33,7 @@ def synthetic_records(n_images: int, n_preds: int, seed: int = 0) -> list[dict]:
     rng = np.random.default_rng(seed)
     recs = []
     for i in range(n_images):
-        n = int(rng.integers(3, 9))
+        n = int(rng.integers(3, MAX_OBJECTS + 1))
         cls = rng.integers(1, 7, n)
         R = random_rotation(rng, n)
         t = np.stack([rng.uniform(-0.3, 0.3, n), rng.uniform(-0.2, 0.2, n), rng.uniform(0.5, 1.2, n)], 1)
@@ -58,14 +58,24 @@ def synthetic_records(n_images: int, n_preds: int, seed: int = 0) -> list[dict]:
     return recs
 
 
-def main() -> None:
+#: synthetic_records draws up to this many objects per image, each with one true-positive prediction
+MAX_OBJECTS = 8
+
+
+def main(argv: list[str] | None = None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--images", type=int, default=2754)
-    ap.add_argument("--preds", type=int, default=100)
-    ap.add_argument("--loop-images", type=int, default=100, help="images timed with the plain loop (extrapolated)")
+    ap.add_argument("--preds", type=int, default=100, help=f"predictions per image (at least {MAX_OBJECTS})")
+    ap.add_argument("--loop-images", type=int, default=100,
+                    help="images timed with the plain loop (extrapolated; at most --images are used)")
     ap.add_argument("--protocol", default="nocs")
     ap.add_argument("--repeat", type=int, default=3)
-    a = ap.parse_args()
+    a = ap.parse_args(argv)
+    for name, value, low in (("--images", a.images, 1), ("--loop-images", a.loop_images, 1),
+                             ("--repeat", a.repeat, 1), ("--preds", a.preds, MAX_OBJECTS)):
+        if value < low:
+            ap.error(f"{name} must be >= {low}, got {value}"
+                     + (f" (images hold up to {MAX_OBJECTS} objects, one prediction each)" if name == "--preds" else ""))
     recs = synthetic_records(a.images, a.preds)
     t0 = time.perf_counter()
     evaluate(recs, a.protocol)
@@ -79,20 +89,22 @@ def main() -> None:
         times.append(time.perf_counter() - t0)
         cpu.append(time.process_time() - c0)
     t_vec = min(times)
-    sub = flatten_records([validate_record(r) for r in recs[: a.loop_images]])
+    n_loop = min(a.loop_images, a.images)  # the loop times n_loop images, scaled up to all of them
+    sub = flatten_records([validate_record(r) for r in recs[:n_loop]])
     t0 = time.perf_counter()
     m_loop = evaluate_loop(sub, a.protocol)
     t_loop_sub = time.perf_counter() - t0
     m_vec_sub = evaluate_flat(sub, a.protocol)
     diff = max(abs(m_loop["mean"][k] - m_vec_sub["mean"][k]) for k in m_loop["mean"])
-    t_loop = t_loop_sub * a.images / a.loop_images
+    t_loop = t_loop_sub * a.images / n_loop
     print(f"images={a.images} predictions/image={a.preds} protocol={a.protocol} "
           f"(predictions={m['num_predictions']}, gt={m['num_gt']})")
     print(f"vectorised evaluate_flat: {t_vec:.3f} s wall (best of {a.repeat}), {min(cpu):.3f} s CPU (all threads); "
           f"evaluate incl. validation: {t_full:.3f} s wall")
     import os
     print(f"machine: {os.cpu_count()} CPUs, load average {os.getloadavg()[0]:.1f} (timings are inflated under load)")
-    print(f"plain per-image loop: {t_loop_sub:.2f} s for {a.loop_images} images -> {t_loop:.1f} s extrapolated; "
+    print(f"plain per-image loop: {t_loop_sub:.2f} s for {n_loop} images -> {t_loop:.1f} s "
+          f"{'extrapolated' if n_loop < a.images else 'for all'}; "
           f"ratio loop/vectorised = {t_loop / t_vec:.0f}x (max |mean diff| on the subset {diff:.2g})")
     print("mean:", {k: round(v, 2) for k, v in m["mean"].items()})
 

@@ -4,8 +4,11 @@
 
 Builds a small synthetic REAL-like train index in a temporary folder (yopo.data.synthetic +
 yopo.data.nocs), then iterates a torch DataLoader over YopoDataset(train=True) with the
-params.yaml augmentation and prints images/s (first epoch excluded as warm-up). Target:
->= 150 images/s with 2 workers on 2 cores.
+params.yaml augmentation and prints images/s (first epoch excluded as warm-up). As in training
+(``yopo.train.engine.Trainer._loader``), the loader is built afresh each epoch without persistent
+workers, so every epoch's figure includes the start-up of its workers and each epoch's workers
+see that epoch's augmentation draws (``set_epoch``). Target: >= 150 images/s with 2 workers on
+2 cores.
 """
 
 from __future__ import annotations
@@ -34,6 +37,15 @@ def _worker_init(_: int) -> None:
     torch.set_num_threads(1)
 
 
+def epoch_loader(ds, epoch: int, batch_size: int, workers: int, collate=collate_fn) -> DataLoader:
+    """The loader of one epoch, built as training builds it (``yopo.train.engine.Trainer._loader``):
+    afresh, without persistent workers, after ``ds.set_epoch(epoch)`` so that its workers copy
+    this epoch's dataset (persistent workers would keep repeating the first epoch's draws)."""
+    ds.set_epoch(epoch)
+    return DataLoader(ds, batch_size=batch_size, shuffle=True, num_workers=workers, collate_fn=collate,
+                      worker_init_fn=_worker_init if workers else None, persistent_workers=False, drop_last=False)
+
+
 def make_train_index(folder: str | Path, images: int, prepare_params: dict) -> Path:
     """Generate ``images`` REAL-like synthetic train images under ``folder`` and prepare their index."""
     root = Path(folder) / "synthetic_real"
@@ -54,6 +66,10 @@ def main() -> int:
                     help="train.augment.exact_cut_boxes=false (no mask decode for objects cut by the border)")
     ap.add_argument("--index", default=None, help="use this prepared train index instead of generating one")
     args = ap.parse_args()
+    for name, value, low in (("--images", args.images, 1), ("--workers", args.workers, 0),
+                             ("--batch-size", args.batch_size, 1), ("--epochs", args.epochs, 1)):
+        if value < low:
+            ap.error(f"{name} must be >= {low}, got {value}")
     # One OpenCV thread per process, set here, before any OpenCV call: forked workers inherit it.
     # Setting it in a worker instead deadlocks that worker once the parent has started OpenCV's
     # thread pool (the synthetic generation below does).
@@ -70,9 +86,6 @@ def main() -> int:
         setup = time.perf_counter() - t0
         print(f"setup {setup:.1f} s", file=sys.stderr)
         ds = YopoDataset([index], params, train=True)
-        dl = DataLoader(ds, batch_size=args.batch_size, shuffle=True, num_workers=args.workers, collate_fn=collate_fn,
-                        worker_init_fn=_worker_init if args.workers else None, persistent_workers=args.workers > 0,
-                        drop_last=False)
         # CPU time per image in this process (decode + augment + normalise, plus collate): the
         # figure that does not depend on how many other processes share the cores.
         n_cpu = min(len(ds), 32)
@@ -81,13 +94,14 @@ def main() -> int:
         for k in range(0, n_cpu, args.batch_size):
             collate_fn(items[k : k + args.batch_size])
         cpu_ms = (time.process_time() - c0) / n_cpu * 1000
-        print(f"CPU time per image: {cpu_ms:.1f} ms -> {args.workers * 1000 / cpu_ms:.0f} images/s on "
-              f"{args.workers} dedicated cores", file=sys.stderr)
+        cores = max(args.workers, 1)  # workers 0: the main process loads, on one core
+        print(f"CPU time per image: {cpu_ms:.1f} ms -> {cores * 1000 / cpu_ms:.0f} images/s on "
+              f"{cores} dedicated core{'s' if cores > 1 else ''}", file=sys.stderr)
         rates = []
         for epoch in range(args.epochs):
-            ds.set_epoch(epoch)
             n, t = 0, time.perf_counter()
-            for images, masks, targets in dl:
+            # a fresh loader per epoch (timed with its worker start-up, which training pays too)
+            for images, masks, targets in epoch_loader(ds, epoch, args.batch_size, args.workers):
                 n += images.shape[0]
             dt = time.perf_counter() - t
             rates.append(n / dt)
@@ -98,7 +112,7 @@ def main() -> int:
                "images_per_s": round(sum(steady) / len(steady), 1), "per_epoch": [round(r, 1) for r in rates],
                "exact_cut_boxes": params["train"]["augment"]["exact_cut_boxes"],
                "cpu_ms_per_image": round(cpu_ms, 2),
-               "cpu_bound_images_per_s": round(max(args.workers, 1) * 1000 / cpu_ms, 1),
+               "cpu_bound_images_per_s": round(cores * 1000 / cpu_ms, 1),
                "load_average_1min": round(os.getloadavg()[0], 2), "cpus": os.cpu_count(),
                "target_images_per_s": 150}
         print(json.dumps(out))

@@ -53,6 +53,11 @@ def one_run(train_index: list[str], workers: int, seconds: float, variant: str, 
             "ms_per_step": round(60000.0 * minutes / max(steps, 1), 1)}
 
 
+def run_dir(tmp: str | Path, round_index: int, position: int, workers: int) -> Path:
+    """The output folder of one run: by round and by the setting's position in ``--workers``."""
+    return Path(tmp) / f"run_{round_index}_{position}_w{workers}"
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--train-index", nargs="+", default=None, metavar="DIR",
@@ -68,6 +73,9 @@ def main() -> int:
     ap.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE")
     ap.add_argument("--json", default=None, help="also write the summary here")
     args = ap.parse_args()
+    if args.rounds < 1 or args.seconds <= 0 or args.images < 1 or min(args.workers) < 0:
+        ap.error(f"need --rounds >= 1 (got {args.rounds}), --seconds > 0 (got {args.seconds}), "
+                 f"--images >= 1 (got {args.images}) and --workers >= 0 (got {args.workers})")
     with tempfile.TemporaryDirectory(prefix="yopo_bench_contention_") as tmp:
         index = args.train_index
         if index is None:
@@ -79,9 +87,10 @@ def main() -> int:
             index = [str(make_train_index(tmp, args.images, params["data"]["prepare"]))]
         runs = []
         for r in range(args.rounds):
-            for w in args.workers:
+            for i, w in enumerate(args.workers):
                 t0 = time.perf_counter()
-                res = one_run(index, w, args.seconds, args.variant, args.threads, Path(tmp) / f"run_{r}_{w}",
+                # named by position too: a setting listed twice (--workers 0 0) gets its own folder
+                res = one_run(index, w, args.seconds, args.variant, args.threads, run_dir(tmp, r, i, w),
                               args.overrides)
                 res["round"] = r + 1
                 runs.append(res)
@@ -98,10 +107,11 @@ def main() -> int:
         "speedup_vs_first_per_round": {str(w): [round(a / b, 3) for a, b in zip(by_w[first], v)]
                                        for w, v in by_w.items() if w != first},
     }
-    text = json.dumps(summary, indent=2)
-    print(text)
+    print(json.dumps(summary, indent=2))
     if args.json:
-        Path(args.json).write_text(text + "\n")
+        from yopo.io import write_json_atomic
+
+        write_json_atomic(args.json, summary)
     return 0
 
 

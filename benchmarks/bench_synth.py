@@ -54,15 +54,13 @@ def main() -> int:
         pool = S.ModelPool(args.seed + 1, flavour, args.split, S.SceneOptions().models_per_class)
         K = S.flavour_intrinsics(flavour, args.width, args.height)
         opts = S.SceneOptions()
-        done = 0
-        scene = 0
-        while done < args.images:  # rendering only: layouts and frames as generate_dataset draws them
-            rng = S.scene_rng(args.seed + 1, flavour, args.split, scene)
+        # rendering only: scenes, layouts and frames (noise included) as generate_dataset draws them
+        for plan in S.plan_scenes(flavour, args.images, opts):
+            rng = S.scene_rng(args.seed + 1, flavour, args.split, plan.index)
             layout = S.sample_layout(rng, pool, opts, frames, K, args.width, args.height)
-            for f in range(min(frames, args.images - done)):
-                S.render_frame(layout, f, K, args.width, args.height, opts, rng)
-                done += 1
-            scene += 1
+            for _ in S.render_frames(layout, rng, K, args.width, args.height, opts, args.seed + 1, plan.index,
+                                     plan.frames):
+                pass
         render_wall, render_cpu = time.perf_counter() - t0, time.process_time() - c0
         with tempfile.TemporaryDirectory(prefix="bench_synth_") as tmp:
             t0, c0 = time.perf_counter(), time.process_time()

@@ -75,8 +75,20 @@ def main(argv=None) -> int:
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--json", default=None, help="also write the figures to this JSON file")
     a = ap.parse_args(argv)
+    for name, value in (("--steps", a.steps), ("--batch", a.batch), ("--threads", a.threads)):
+        if value < 1:
+            ap.error(f"{name} must be >= 1, got {value}")
+    if a.size is not None and min(a.size) < 1:
+        ap.error(f"--size {a.size[0]} {a.size[1]}: width and height must be >= 1")
     sys.path.insert(0, str(REPO))
     import torch
+
+    try:
+        dev = torch.device(a.device)
+    except RuntimeError:
+        ap.error(f"--device {a.device}: not a torch device (cpu, cuda or cuda:N)")
+    if dev.type == "cuda" and not torch.cuda.is_available():
+        ap.error(f"--device {a.device}: CUDA is not available on this machine")
 
     from yopo.config import load_params
     from yopo.train.engine import Trainer
@@ -91,7 +103,6 @@ def main(argv=None) -> int:
     params = load_params(variant=variant, overrides=a.overrides)
     size = a.size or params["train"]["input_size"] or [640, 480]
     W, H = int(size[0]), int(size[1])
-    dev = torch.device(a.device)
     torch.manual_seed(0)
     model = build_model(params, 6).to(dev)
     crit = build_criterion(params, 6).to(dev)

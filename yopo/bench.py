@@ -32,7 +32,7 @@ from torch import nn
 from .evaluation.paper_numbers import INFERENCE_MS as _PAPER
 from .io import ConfigError
 
-__all__ = ["PAPER_MS", "PARTS", "benchmark_model", "time_breakdown"]
+__all__ = ["PAPER_MS", "PARTS", "benchmark_model", "part_timer", "time_breakdown"]
 
 #: The paper's figures (ms per image on one RTX A6000), by backbone (from yopo.evaluation.paper_numbers).
 PAPER_MS: dict[str, dict[str, float]] = {
@@ -52,18 +52,30 @@ def _sync(device: torch.device) -> None:
         torch.cuda.synchronize(device)
 
 
-class _PartTimer:
-    """Accumulates wall time between pre- and post-forward hooks of the modules of each part."""
+def _submodule(model: nn.Module, name: str) -> nn.Module | None:
+    """``model``'s submodule at the dotted path ``name`` (``transformer.encoder``, ``backbone.0``); None if absent."""
+    try:
+        return model.get_submodule(name)
+    except AttributeError:
+        return None
 
-    def __init__(self, model: nn.Module, device: torch.device) -> None:
+
+class _PartTimer:
+    """Accumulates wall time between pre- and post-forward hooks of the modules of each part.
+
+    ``parts`` maps a part name to the dotted module paths it times (default :data:`PARTS`).
+    """
+
+    def __init__(self, model: nn.Module, device: torch.device, parts: Mapping[str, Sequence[str]] = PARTS) -> None:
         self.device = device
-        self.totals: dict[str, float] = dict.fromkeys(PARTS, 0.0)
-        self.calls: dict[str, int] = dict.fromkeys(PARTS, 0)
+        self.parts = {p: tuple(names) for p, names in parts.items()}
+        self.totals: dict[str, float] = dict.fromkeys(self.parts, 0.0)
+        self.calls: dict[str, int] = dict.fromkeys(self.parts, 0)
         self._start: dict[int, float] = {}
         self._handles = []
-        for part, names in PARTS.items():
+        for part, names in self.parts.items():
             for name in names:
-                module = getattr(model, name, None)
+                module = _submodule(model, name)
                 if module is None:
                     continue
                 # A ModuleList (DINO keeps the backbone in one) is never called itself: time its members.
@@ -71,8 +83,7 @@ class _PartTimer:
                 for m in members:
                     self._handles.append(m.register_forward_pre_hook(self._pre(m)))
                     self._handles.append(m.register_forward_hook(self._post(m, part)))
-        missing = [p for p, names in PARTS.items() if not any(getattr(model, n, None) is not None for n in names)]
-        self.missing = missing
+        self.missing = [p for p, names in self.parts.items() if not any(_submodule(model, n) is not None for n in names)]
 
     def _pre(self, module: nn.Module) -> Callable:
         def hook(mod: nn.Module, args: Any) -> None:
@@ -90,8 +101,8 @@ class _PartTimer:
         return hook
 
     def reset(self) -> None:
-        self.totals = dict.fromkeys(PARTS, 0.0)
-        self.calls = dict.fromkeys(PARTS, 0)
+        self.totals = dict.fromkeys(self.parts, 0.0)
+        self.calls = dict.fromkeys(self.parts, 0)
 
     def remove(self) -> None:
         for h in self._handles:
@@ -99,8 +110,15 @@ class _PartTimer:
 
 
 @contextmanager
-def _part_timer(model: nn.Module, device: torch.device) -> Iterator[_PartTimer]:
-    timer = _PartTimer(model, device)
+def part_timer(model: nn.Module, device: torch.device,
+               parts: Mapping[str, Sequence[str]] = PARTS) -> Iterator[_PartTimer]:
+    """Hooks that time ``parts`` (part name -> dotted module paths) of ``model`` while the block runs.
+
+    The timer's ``totals`` (seconds) and ``calls`` accumulate per part until ``reset()``; on
+    CUDA every hook synchronises ``device``. Parts none of whose modules exist are listed in
+    ``missing``. The hooks are removed on exit.
+    """
+    timer = _PartTimer(model, device, parts)
     try:
         yield timer
     finally:
@@ -131,9 +149,11 @@ def time_breakdown(
 ) -> dict[str, Any]:
     """Time ``postprocess(forward())`` end to end, then the parts of :data:`PARTS` with hooks.
 
-    Returns ms **per image**, medians over the iterations (``total``, ``forward``,
-    ``postprocess``, each part, ``other``), the mean end-to-end time (``total_mean``), ``fps``
-    (from the median) and ``share`` (percent of the hooked forward per part).
+    Returns ms **per image**, medians over the iterations (``total``, ``forward`` and
+    ``postprocess`` of the un-hooked run, each part and ``forward_hooked`` of the hooked run,
+    ``other`` = ``forward_hooked`` less the parts), the mean end-to-end time (``total_mean``),
+    ``fps`` (from the median total) and ``share`` (percent of the hooked forward per part).
+    Each figure is its own median, so ``forward + postprocess`` need not equal ``total``.
     """
     if iterations < 1:
         raise ConfigError(f"bench: images must be at least the batch size ({batch_size}); got {iterations} iterations")
@@ -141,7 +161,7 @@ def time_breakdown(
         for _ in range(warmup):
             postprocess(forward())
         _sync(device)
-        totals, fwds = [], []
+        totals, fwds, posts = [], [], []
         for i in range(iterations):
             t0 = time.perf_counter()
             out = forward()
@@ -152,9 +172,10 @@ def time_breakdown(
             t2 = time.perf_counter()
             totals.append(t2 - t0)
             fwds.append(t1 - t0)
+            posts.append(t2 - t1)
             if log and (i + 1) % max(1, iterations // 5) == 0:
                 log(f"bench: end to end {i + 1}/{iterations}, {1000 * statistics.median(totals) / batch_size:.1f} ms/img")
-        with _part_timer(model, device) as timer:
+        with part_timer(model, device) as timer:
             forward()  # one hooked pass untimed (hook overheads warm up)
             hooked, per_part = [], {p: [] for p in PARTS}
             for _ in range(iterations):
@@ -178,7 +199,7 @@ def time_breakdown(
         "total": total,
         "total_mean": per_img * statistics.mean(totals),
         "forward": fwd,
-        "postprocess": total - fwd,
+        "postprocess": per_img * statistics.median(posts),
         **parts,
         "other": max(0.0, hooked_ms - sum(parts.values())),
         "forward_hooked": hooked_ms,
@@ -215,7 +236,10 @@ def benchmark_model(
 
     if batch_size < 1 or images < batch_size:
         raise ConfigError(f"bench: need images >= batch_size >= 1 (images={images}, batch_size={batch_size})")
-    dev = resolve_device(device)
+    try:
+        dev = resolve_device(device)
+    except RuntimeError as exc:  # torch.device("gpu"): not a device string
+        raise ConfigError(f"--device {device}: not a torch device; use auto, cpu, cuda or cuda:N") from exc
     torch.manual_seed(0)
     model = build_model(params, num_classes=num_classes).to(dev).eval()
     width, height = int(input_size[0]), int(input_size[1])
@@ -230,6 +254,14 @@ def benchmark_model(
     def post(out: Any) -> Any:
         return postprocess(out, inp["image_sizes"], **options.kwargs())
 
+    try:  # one untimed pass: an input the network cannot take fails here with a clear message
+        with torch.inference_mode():
+            post(forward())
+    except torch.cuda.OutOfMemoryError:
+        raise  # the input is fine; the device is too small (say so as torch does, not as a bad --input-size)
+    except (RuntimeError, ValueError) as exc:
+        raise ConfigError(f"bench: the {params['model']['backbone']} network fails on a {width}x{height} input "
+                          f"(--input-size) at batch size {batch_size}: {exc}") from exc
     iterations = images // batch_size
     timing = time_breakdown(model, forward, post, iterations, warmup, dev, batch_size, log)
     backbone = params["model"]["backbone"]
@@ -253,7 +285,8 @@ def benchmark_model(
         "parameters_M": round(sum(p.numel() for p in model.parameters()) / 1e6, 3),
         "num_queries": int(params["model"]["num_queries"]),
         "torch": torch.__version__,
-        "ms_per_image": {k: round(v, 3) for k, v in timing.items() if isinstance(v, float)},
+        # ms per image only: fps (not a time) is the flat key above
+        "ms_per_image": {k: round(v, 3) for k, v in timing.items() if isinstance(v, float) and k != "fps"},
         "share_percent": {k: round(v, 1) for k, v in timing["share"].items()},
         "calls_per_forward": timing["calls_per_forward"],
         "paper_ms_per_image_a6000": PAPER_MS.get(key),

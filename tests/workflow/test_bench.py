@@ -8,7 +8,7 @@ import time
 import torch
 from torch import nn
 
-from yopo.bench import benchmark_model, time_breakdown
+from yopo.bench import benchmark_model, part_timer, time_breakdown
 from yopo.cli import main
 from yopo.config import load_params
 
@@ -58,6 +58,64 @@ def test_batch_size_divides_the_times_per_image():
     assert 30 / 4 * 0.95 <= res["backbone"] <= 30 / 4 + 10
 
 
+def test_postprocess_is_the_median_of_the_per_iteration_post_processing_times():
+    # forwards of 10, 20, 30 ms; post-processing 15 ms once, then ~0: its median is ~0, while the
+    # difference of the medians (total 25 - forward 20) would say 5 ms
+    fw = iter([0.0, 0.010, 0.020, 0.030])
+    pp = iter([0.0, 0.015, 0.0, 0.0])
+
+    def forward():
+        time.sleep(next(fw, 0.0))
+
+    def post(_):
+        time.sleep(next(pp, 0.0))
+
+    res = time_breakdown(nn.Module(), forward, post, iterations=3, warmup=1, device=torch.device("cpu"))
+    assert res["postprocess"] < 2.5, res
+    assert res["forward"] >= 19.0
+
+
+def test_part_timer_times_dotted_module_paths_of_any_parts():
+    class Inner(nn.Module):
+        def __init__(self) -> None:
+            super().__init__()
+            self.encoder, self.decoder = Sleep(0.02), Sleep(0.01)
+
+        def forward(self, x):
+            return self.decoder(self.encoder(x))
+
+    class Net(nn.Module):
+        def __init__(self) -> None:
+            super().__init__()
+            self.backbone, self.transformer = nn.ModuleList([Sleep(0.0)]), Inner()
+
+        def forward(self, x):
+            return self.transformer(self.backbone[0](x))
+
+    net = Net()
+    parts = {"backbone": ("backbone",), "encoder": ("transformer.encoder",), "decoder": ("transformer.decoder",),
+             "absent": ("transformer.nothing",)}
+    with part_timer(net, torch.device("cpu"), parts) as timer:
+        net(torch.zeros(1))
+        assert timer.totals["encoder"] >= 0.019 and 0.009 <= timer.totals["decoder"] < timer.totals["encoder"]
+        assert timer.calls == {"backbone": 1, "encoder": 1, "decoder": 1, "absent": 0}
+        assert timer.missing == ["absent"]
+    net(torch.zeros(1))  # hooks removed on exit
+    assert timer.calls["encoder"] == 1
+
+
+def test_bench_refuses_a_bad_device_or_input_size_with_a_message(capsys):
+    base = ["bench", "--variant", "tiny", "--images", "1", "--warmup", "0"]
+    assert main(base + ["--device", "gpu"]) == 2
+    assert "--device gpu" in capsys.readouterr().err
+    assert main(base + ["--device", "cpu", "--input-size", "0", "48"]) == 2
+    assert "--input-size 0 48" in capsys.readouterr().err
+    # too few encoder tokens for the 50 queries: the model's message, as a clean error naming the option
+    assert main(base + ["--device", "cpu", "--input-size", "64", "48"]) == 2
+    err = capsys.readouterr().err
+    assert "--input-size" in err and "num_queries" in err and "Traceback" not in err
+
+
 def test_tiny_yopo_breakdown_and_json_for_the_tables(tmp_path, capsys):
     from yopo.evaluation.tables import INFERENCE_KEYS
 
@@ -68,9 +126,15 @@ def test_tiny_yopo_breakdown_and_json_for_the_tables(tmp_path, capsys):
     # the shared pose head runs once on all decoder layers' queries, the proposals' head once
     assert res["calls_per_forward"]["pose_head"] == 2
     assert "missing_parts" not in res and res["label"] == "tiny"
+    ms = res["ms_per_image"]
+    assert "fps" not in ms and res["fps"] > 0  # FPS is no time per image: only the flat key
+    assert abs(ms["forward_hooked"] - (ms["backbone"] + ms["transformer"] + ms["pose_head"] + ms["other"])) < 0.01
     out = tmp_path / "b.json"
     assert main(["bench", "--variant", "tiny", "--images", "1", "--warmup", "0", "--input-size", "160", "128",
                  "--device", "cpu", "--out", str(out)]) == 0
     data = json.loads(out.read_text())
     assert set(INFERENCE_KEYS) <= set(data) and "device" in data
+    # the summary line puts the parts beside the hooked run's forward time, which they add up to
+    line = capsys.readouterr().err.strip().splitlines()[-1]
+    assert f"forward {data['ms_per_image']['forward_hooked']:.1f} ms = backbone" in line, line
     assert data["paper_ms_per_image_a6000"] is None  # no paper figure for the tiny model

@@ -4,6 +4,8 @@
 
 The JSON has ``total_ms, fps, backbone_ms, transformer_ms, pose_head_ms`` (what ``yopo tables``
 puts in tables/inference_time.md), the device, and the full breakdown under ``ms_per_image``.
+The summary line on stderr gives the end-to-end figures of the un-hooked run, then the parts of
+the hooked run beside that run's forward time (``forward_hooked`` = parts + ``other``).
 """
 
 from __future__ import annotations
@@ -44,12 +46,17 @@ def run(args: argparse.Namespace) -> int:
     params = load_params(args.params, args.variant)
     if args.images < 1 or args.warmup < 0:
         raise ConfigError(f"--images {args.images} must be >= 1 and --warmup {args.warmup} >= 0")
+    if min(args.input_size) < 1:
+        raise ConfigError(f"--input-size {args.input_size[0]} {args.input_size[1]}: width and height must be >= 1")
     res = bench.benchmark_model(params, args.images, args.warmup, args.input_size, args.batch_size, args.device,
                                 args.num_classes, args.amp, args.label, _log)
     ms = res["ms_per_image"]
-    _log(f"bench {res['label']} on {res['device']}: {ms['total']:.1f} ms/img ({res['fps']:.1f} FPS); "
-         f"backbone {ms['backbone']:.1f}, transformer {ms['transformer']:.1f}, pose head {ms['pose_head']:.1f}, "
-         f"other {ms['other']:.1f} ms")
+    # two runs: end to end without hooks (total, forward and post-processing, each its own median),
+    # and the hooked run the parts come from (they add up to its forward time, not to the total)
+    _log(f"bench {res['label']} on {res['device']}: {ms['total']:.1f} ms/img ({res['fps']:.1f} FPS) end to end "
+         f"(un-hooked run: forward {ms['forward']:.1f}, post-processing {ms['postprocess']:.1f}); "
+         f"hooked run, forward {ms['forward_hooked']:.1f} ms = backbone {ms['backbone']:.1f} + transformer "
+         f"{ms['transformer']:.1f} + pose head {ms['pose_head']:.1f} + other {ms['other']:.1f}")
     if args.out:
         write_json_atomic(args.out, res)
     else:

@@ -67,7 +67,7 @@ import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Callable, Mapping, Sequence
+from typing import Any, Callable, Iterator, Mapping, Sequence
 
 import cv2
 import numpy as np
@@ -1137,16 +1137,7 @@ def render_scene(seed: int = 0, flavour: str = "real", split: str = "train", sce
     K = flavour_intrinsics(flavour, width, height)
     rng = scene_rng(seed, flavour, split, scene)
     layout = sample_layout(rng, pool, options, frames, K, width, height)
-    out = None
-    for f in range(frame + 1):  # noise draws follow the frame order, as in generate_dataset
-        noise_rng = np.random.default_rng(rng.integers(0, 2**63)) if f <= frame else None
-        if f == frame:
-            out = render_frame(layout, f, K, width, height, options, noise_rng)
-    assert out is not None
-    if options.depth_noise_mm > 0:
-        dn = np.random.default_rng(np.random.SeedSequence([int(seed), 99, int(scene), int(frame)]))
-        out.depth = _noisy_depth(out.depth, dn, options.depth_noise_mm)
-    return out
+    return next(render_frames(layout, rng, K, width, height, options, seed, scene, frame + 1, start=frame))
 
 
 def render_scene_frames(seed: int = 0, flavour: str = "real", split: str = "train", scene: int = 0,
@@ -1160,14 +1151,28 @@ def render_scene_frames(seed: int = 0, flavour: str = "real", split: str = "trai
     K = flavour_intrinsics(flavour, width, height)
     rng = scene_rng(seed, flavour, split, scene)
     layout = sample_layout(rng, pool, options, frames, K, width, height)
-    out = []
-    for f in range(frames):
-        frame = render_frame(layout, f, K, width, height, options, np.random.default_rng(rng.integers(0, 2**63)))
+    return list(render_frames(layout, rng, K, width, height, options, seed, scene, frames))
+
+
+def render_frames(layout: SceneLayout, rng: np.random.Generator, K: np.ndarray, width: int, height: int,
+                  options: SceneOptions, seed: int, scene: int, stop: int, start: int = 0) -> Iterator[RenderedFrame]:
+    """Frames ``start .. stop - 1`` of a scene, rendered lazily, exactly as :func:`generate_dataset` writes them.
+
+    ``layout`` was drawn by :func:`sample_layout` from ``rng`` (the scene's :func:`scene_rng`),
+    which then gives each frame's noise generator in frame order (so frames before ``start``
+    still take their draw, unrendered); ``depth_noise_mm`` noise comes from its own
+    (``seed``, ``scene``, frame) generator. The one per-frame render path of the generator,
+    :func:`render_scene`, :func:`render_scene_frames` and ``benchmarks/bench_synth.py``.
+    """
+    for f in range(int(stop)):
+        noise_rng = np.random.default_rng(rng.integers(0, 2**63))
+        if f < start:
+            continue
+        frame = render_frame(layout, f, K, width, height, options, noise_rng)
         if options.depth_noise_mm > 0:
             dn = np.random.default_rng(np.random.SeedSequence([int(seed), 99, int(scene), f]))
             frame.depth = _noisy_depth(frame.depth, dn, options.depth_noise_mm)
-        out.append(frame)
-    return out
+        yield frame
 
 
 def _frames_per_scene(flavour: str, options: SceneOptions) -> int:
@@ -1474,12 +1479,8 @@ def generate_scene(out_dir: str | os.PathLike, flavour: str, split: str, plan: _
     tmp = make_temp_dir(root, f"scene.{plan.folder}")
     frames = []
     try:
-        for f in range(plan.frames):
-            noise_rng = np.random.default_rng(rng.integers(0, 2**63))
-            frame = render_frame(layout, f, K, width, height, options, noise_rng)
-            if options.depth_noise_mm > 0:
-                dn = np.random.default_rng(np.random.SeedSequence([int(seed), 99, plan.index, f]))
-                frame.depth = _noisy_depth(frame.depth, dn, options.depth_noise_mm)
+        for f, frame in enumerate(render_frames(layout, rng, K, width, height, options, seed, plan.index,
+                                                plan.frames)):
             _write_frame_files(tmp, f, frame, flavour, options.png_compression)
             frames.append(frame)
         # Models before the scene becomes visible, so a complete scene never references a missing model.
@@ -1616,7 +1617,7 @@ def options_from_params(synthetic: Mapping[str, Any]) -> dict[str, Any]:
 
 __all__ = [
     "FLAVOURS", "SPLITS", "SceneOptions", "Mesh", "Model", "ModelPool", "SceneLayout", "PlacedObject",
-    "InstanceGT", "RenderedFrame", "Raster", "rasterize", "render_frame", "render_scene", "render_scene_frames",
+    "InstanceGT", "RenderedFrame", "Raster", "rasterize", "render_frame", "render_frames", "render_scene", "render_scene_frames",
     "sample_layout",
     "build_model", "model_name", "flavour_intrinsics", "generate_dataset", "generate_scene", "plan_scenes",
     "encode_color", "encode_mask", "decode_mask", "encode_coord", "decode_coord", "encode_depth_real",
