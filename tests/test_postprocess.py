@@ -85,6 +85,40 @@ def test_options_from_the_evaluation_section():
         PostprocessOptions.from_params({"nms_iou": 1.0})
 
 
+def test_a_score_equal_to_the_threshold_is_kept():
+    # "minimum score kept" (score >= threshold, as the evaluator selects): logit 0 scores exactly 0.5
+    out = _outputs()
+    out["pred_logits"][0, 1, 2] = 0.0
+    det, = postprocess(out, [[480, 640]], top_n=100, score_threshold=0.5)
+    assert det["scores"].tolist()[-1] == 0.5 and len(det["scores"]) == 4  # 3.0, 2.0, 1.0 and the 0.0 logit
+    assert det["class_ids"][-1] == 3
+    det, = postprocess(out, [[480, 640]], top_n=100, score_threshold=float(np.nextafter(np.float32(0.5), np.float32(1))))
+    assert len(det["scores"]) == 3
+
+
+@pytest.mark.parametrize("field,value", [
+    ("top_n", 0), ("top_n", -3), ("top_n", 2.5),
+    ("score_threshold", -0.1), ("score_threshold", 1.5), ("score_threshold", float("nan")),
+    ("score_threshold", float("inf")),
+    ("nms_iou", 0.0), ("nms_iou", 1.0), ("nms_iou", float("nan")),
+])
+def test_options_and_postprocess_refuse_out_of_range_values_naming_the_field(field, value):
+    # the rules of params.schema.yaml's evaluation section (and the CLI's --top-n / --score-threshold)
+    with pytest.raises(ValueError, match=rf"evaluation\.{field} "):
+        PostprocessOptions(**{field: value})
+    with pytest.raises(ValueError, match=rf"postprocess: {field} "):
+        postprocess(_outputs(), [[480, 640]], **{field: value})
+    if field != "nms_iou":  # from_params turns an nms_iou of 0 or below off (the "0 = no NMS" of --nms-iou)
+        with pytest.raises(ValueError, match=rf"evaluation\.{field} "):
+            PostprocessOptions.from_params({field: value})
+
+
+def test_options_accept_the_range_bounds():
+    assert PostprocessOptions(top_n=1, score_threshold=0.0).top_n == 1
+    assert PostprocessOptions(score_threshold=1.0, nms_iou=0.5).score_threshold == 1.0
+    assert PostprocessOptions.from_params({"nms_iou": 0.0}).nms_iou is None
+
+
 def test_records_validate_in_evaluation_format():
     io = pytest.importorskip("yopo.evaluation.io")
     out = _outputs()
@@ -103,8 +137,16 @@ def test_records_validate_in_evaluation_format():
     rec, = to_prediction_records(det, [tgt])
     assert rec["gt_class_ids"].tolist() == [2, 6] and rec["gt_handle_visibility"].tolist() == [1, 0]
     io.validate_record(rec)
-    with pytest.raises(ValueError):
-        to_prediction_records(det, [dict(tgt, image_id=None) | {}][:0])
+    with pytest.raises(ValueError, match="1 detections for 0 targets"):
+        to_prediction_records(det, [])
+    # an image without an id is an error naming its index, not the id 'None' shared by all such images
+    with pytest.raises(ValueError, match="no image id for image 0"):
+        to_prediction_records(det, [dict(tgt, image_id=None)])
+    with pytest.raises(ValueError, match="no image id for image 0"):
+        to_prediction_records(det, [{k: v for k, v in tgt.items() if k != "image_id"}])
+    with pytest.raises(ValueError, match="no image id for image 0"):
+        to_prediction_records(det, [tgt], image_ids=[None])
+    assert to_prediction_records(det, [dict(tgt, image_id=None)], image_ids=["a/0"])[0]["image_id"] == "a/0"
 
 
 def test_a_non_positive_predicted_size_is_clamped_to_a_valid_box():

@@ -30,6 +30,8 @@ evaluator rejects a non-positive extent as invalid input.
 
 from __future__ import annotations
 
+import math
+import numbers
 from dataclasses import asdict, dataclass
 from typing import Any, Mapping, Sequence
 
@@ -39,19 +41,48 @@ from torch import Tensor
 
 from .geometry.boxes import box_cxcywh_to_xyxy, nms
 
-__all__ = ["postprocess", "to_prediction_records", "PostprocessOptions", "SELECT_MODES", "MIN_SIZE_M"]
+__all__ = ["postprocess", "to_prediction_records", "PostprocessOptions", "check_selection", "SELECT_MODES", "MIN_SIZE_M"]
 
 MIN_SIZE_M = 1e-3  # the smallest predicted extent (1 mm): far below any object of the datasets
 
 SELECT_MODES = ("pairs", "argmax")
 
 
-def _check_selection(mode: str, nms_iou: float | None, mode_name: str, nms_name: str) -> None:
-    """The checks of :func:`postprocess` and :class:`PostprocessOptions`, each naming its own key."""
+def check_selection(
+    mode: str = "pairs",
+    nms_iou: float | None = None,
+    top_n: int | None = None,
+    score_threshold: float | None = None,
+    names: Mapping[str, str] | None = None,
+) -> None:
+    """Range checks of the selection settings, the rules of params.schema.yaml's ``evaluation``:
+    ``mode`` in :data:`SELECT_MODES`, ``nms_iou`` None or a 2D IoU in (0, 1), ``top_n`` an
+    integer >= 1, ``score_threshold`` a finite score in [0, 1] (None: not checked).
+
+    ``ValueError`` naming the setting as ``names`` spells it (``{'top_n': '--top-n'}``; default
+    the argument's name). Used by :func:`postprocess` and :class:`PostprocessOptions`.
+    """
+    names = dict(names or {})
+
+    def name(key: str) -> str:
+        return names.get(key, key)
+
     if mode not in SELECT_MODES:
-        raise ValueError(f"{mode_name} {mode!r} not in {SELECT_MODES}")
-    if nms_iou is not None and not 0.0 < float(nms_iou) < 1.0:
-        raise ValueError(f"{nms_name} {nms_iou}: a 2D IoU in (0, 1), or null for no NMS")
+        raise ValueError(f"{name('mode')} {mode!r} not in {SELECT_MODES}")
+    if nms_iou is not None and not 0.0 < float(nms_iou) < 1.0:  # NaN fails too
+        raise ValueError(f"{name('nms_iou')} {nms_iou}: a 2D IoU in (0, 1), or null for no NMS")
+    if top_n is not None and not (_is_integral(top_n) and top_n >= 1):
+        # top_n = 0 would silently keep no detection, and 2.5 is not a count
+        raise ValueError(f"{name('top_n')} {top_n}: must be an integer, at least 1 (detections kept per image)")
+    if score_threshold is not None and not (
+        isinstance(score_threshold, numbers.Real) and math.isfinite(score_threshold) and 0.0 <= score_threshold <= 1.0
+    ):
+        raise ValueError(f"{name('score_threshold')} {score_threshold}: must be a score in [0, 1]")
+
+
+def _is_integral(value: Any) -> bool:
+    """Whether ``value`` is a whole number (an int, or a float such as 100.0; not a bool)."""
+    return isinstance(value, numbers.Real) and not isinstance(value, bool) and float(value).is_integer()
 
 
 @dataclass(frozen=True)
@@ -59,7 +90,8 @@ class PostprocessOptions:
     """How raw outputs become detections: the keyword arguments of :func:`postprocess` that
     params.yaml's ``evaluation`` section sets (``top_n``, ``score_threshold``, ``selection``,
     ``nms_iou``, ``nms_class_wise``), so inference, the in-training evaluator and the benchmarks
-    read them in one place."""
+    read them in one place. Construction range-checks them (:func:`check_selection`; a
+    ``ValueError`` names ``evaluation.<field>``)."""
 
     top_n: int = 100
     score_threshold: float = 0.0
@@ -68,17 +100,19 @@ class PostprocessOptions:
     nms_class_wise: bool = False
 
     def __post_init__(self) -> None:
-        _check_selection(self.mode, self.nms_iou, "evaluation.selection", "evaluation.nms_iou")
-        if int(self.top_n) < 1:
-            raise ValueError(f"evaluation.top_n {self.top_n}: must be at least 1")
+        check_selection(self.mode, self.nms_iou, self.top_n, self.score_threshold,
+                        {k: f"evaluation.{k}" for k in ("nms_iou", "top_n", "score_threshold")}
+                        | {"mode": "evaluation.selection"})
 
     @classmethod
     def from_params(cls, evaluation: Mapping[str, Any] | None, **overrides: Any) -> "PostprocessOptions":
         """The options of a params ``evaluation`` section; ``overrides`` that are not None win."""
         ev = dict(evaluation or {})
         nms_iou = ev.get("nms_iou")
+        top_n = ev.get("top_n", 100)
         values = {
-            "top_n": int(ev.get("top_n", 100)),
+            # a whole number as an int; anything else as given, for __post_init__ to name it (int() would truncate)
+            "top_n": int(top_n) if _is_integral(top_n) else top_n,
             "score_threshold": float(ev.get("score_threshold", 0.0)),
             "mode": str(ev.get("selection", "pairs")),
             "nms_iou": None if nms_iou is None else float(nms_iou),
@@ -117,7 +151,8 @@ def postprocess(
             ``pred_rot``, ``pred_trans``, ``pred_size``).
         image_sizes: (B, 2) unpadded input (H, W) the boxes are normalised by.
         top_n: detections kept per image (at most queries x classes, or queries).
-        score_threshold: minimum score kept.
+        score_threshold: minimum score kept: a score equal to it is kept (``score >=
+            threshold``, as the module docstring and the evaluator's selection have it).
         mode: ``"pairs"`` or ``"argmax"`` (see the module docstring).
         box_sizes: (B, 2) (H, W) to scale the 2D boxes to instead (e.g. the original image).
         nms_iou: None (default, as the paper) or a 2D IoU in (0, 1): greedy NMS over the
@@ -128,7 +163,8 @@ def postprocess(
     ``class_ids`` (n,) int64 1-based, ``scores`` (n,), ``boxes`` (n, 4) xyxy pixels and, with
     the pose head, ``R`` (n, 3, 3), ``t`` (n, 3) metres, ``size`` (n, 3) metres.
     """
-    _check_selection(mode, nms_iou, "postprocess: mode", "postprocess: nms_iou")
+    check_selection(mode, nms_iou, top_n, score_threshold,
+                    {k: f"postprocess: {k}" for k in ("mode", "nms_iou", "top_n", "score_threshold")})
     logits = outputs["pred_logits"].float()
     bsz, nq, nc = logits.shape
     prob = logits.sigmoid()
@@ -190,11 +226,8 @@ def to_prediction_records(
         raise ValueError(f"to_prediction_records: {len(detections)} detections for {len(targets)} targets")
     records = []
     for i, (det, tgt) in enumerate(zip(detections, targets)):
-        if image_ids is not None:
-            image_id = image_ids[i]
-        elif "image_id" in tgt:
-            image_id = tgt["image_id"]
-        else:
+        image_id = image_ids[i] if image_ids is not None else tgt.get("image_id")
+        if image_id is None:  # str(None) would give every such image the same id 'None'
             raise ValueError(f"to_prediction_records: no image id for image {i} (pass image_ids or targets[i]['image_id'])")
         if isinstance(image_id, Tensor):
             image_id = image_id.item()

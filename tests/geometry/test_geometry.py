@@ -75,6 +75,26 @@ def test_backprojection_inverts_projection():
     assert torch.allclose(t, torch.from_numpy(pts), atol=1e-10)
 
 
+def test_backprojection_uses_the_skew_of_k_and_broadcasts_a_scalar_depth():
+    # project() applies the full K; backproject must invert it, skew included (numpy and torch)
+    rng = np.random.default_rng(3)
+    pts = np.column_stack([rng.uniform(-0.3, 0.3, 20), rng.uniform(-0.2, 0.2, 20), rng.uniform(0.3, 1.5, 20)])
+    Ks = K.copy()
+    Ks[0, 1] = 5.0
+    uv = project(pts, Ks)
+    assert np.allclose(backproject(uv, pts[:, 2], Ks), pts, atol=1e-12)
+    t = backproject(torch.from_numpy(uv), torch.from_numpy(pts[:, 2]), torch.from_numpy(Ks))
+    assert torch.allclose(t, torch.from_numpy(pts), atol=1e-10)
+    # one depth for every pixel: (N, 2) with a scalar z gives (N, 3) at that depth
+    flat = pts * (0.8 / pts[:, 2:3])
+    uv = project(flat, Ks)
+    assert np.allclose(backproject(uv, 0.8, Ks), flat, atol=1e-12)
+    t = backproject(torch.from_numpy(uv), 0.8, torch.from_numpy(Ks))
+    assert t.shape == (20, 3) and torch.allclose(t, torch.from_numpy(flat), atol=1e-10)
+    t = backproject(torch.from_numpy(uv), torch.tensor(0.8, dtype=torch.float64), torch.from_numpy(Ks))
+    assert torch.allclose(t, torch.from_numpy(flat), atol=1e-10)
+
+
 def test_scale_and_flip_intrinsics_move_pixels_consistently():
     p = np.array([[0.1, -0.05, 0.8]])
     uv = project(p, K)[0]
@@ -124,6 +144,21 @@ def test_cuboid_projection_contains_centre():
     u, v = project(t, K)
     assert box[0] < u < box[2] and box[1] < v < box[3]
     assert np.allclose(transform_points(corners, R, t).mean(0), t)
+
+
+def test_projected_box_refuses_a_cuboid_reaching_behind_the_camera():
+    # t_z = 0.1 m but the 0.5 m box reaches to z = -0.15: its projection would be a mirrored,
+    # meaningless box, so the error names the smallest corner depth
+    size = np.array([0.5, 0.5, 0.5])
+    with pytest.raises(ValueError, match=r"smallest cuboid corner depth z = -0\.15 m"):
+        projected_box(np.eye(3), np.array([0.0, 0.0, 0.1]), size, K)
+    with pytest.raises(ValueError, match=r"z = 0 m"):  # a corner on the camera plane (projects to infinity)
+        projected_box(np.eye(3), np.array([0.0, 0.0, 0.25]), size, K)
+    # batched: the first offending box is named
+    t = np.array([[0.0, 0.0, 1.0], [0.0, 0.0, 0.1], [0.0, 0.0, 1.0]])
+    with pytest.raises(ValueError, match=r"\(box \(1,\)\)"):
+        projected_box(np.stack([np.eye(3)] * 3), t, np.stack([size] * 3), K)
+    assert projected_box(np.eye(3), np.array([0.0, 0.0, 0.2501]), size, K).shape == (4,)  # all in front
 
 
 def test_mask_to_box_exclusive_max():

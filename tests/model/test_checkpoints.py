@@ -216,50 +216,85 @@ def test_detrex_conversion_roundtrip_loads_strictly_with_80_to_91_rows():
 
 
 class _FakeResponse:
-    def __init__(self, data, status=200):
-        self._buf = io.BytesIO(data)
-        self.status = status
-        self.headers = {"Content-Length": str(len(data))}
+    """An HTTP reply of ``payload`` from byte ``start`` (206 with Content-Range when start > 0)."""
 
-    def read(self, n):
+    def __init__(self, payload, start=0):
+        self._buf = io.BytesIO(payload[start:])
+        self.status = 206 if start else 200
+        self.headers = {"Content-Length": str(len(payload) - start), "ETag": '"v1"'}
+        if start:
+            self.headers["Content-Range"] = f"bytes {start}-{len(payload) - 1}/{len(payload)}"
+
+    def read(self, n=-1):
         return self._buf.read(n)
 
-    def __enter__(self):
-        return self
-
-    def __exit__(self, *a):
-        return False
+    def close(self):
+        pass
 
 
-def test_download_resumes_and_checks_sha256(tmp_path):
+def _server(payload, seen):
+    """A urlopen stand-in serving ``payload`` with Range support; a range past the end is a 416."""
+    import email.message
+    import urllib.error
+
+    def urlopen(req, timeout):
+        rng = req.headers.get("Range")
+        seen.append(rng)
+        start = int(rng.split("=")[1].rstrip("-")) if rng else 0
+        if start >= len(payload) and rng:
+            hdrs = email.message.Message()
+            hdrs["Content-Range"] = f"bytes */{len(payload)}"
+            raise urllib.error.HTTPError(req.full_url, 416, "Range Not Satisfiable", hdrs, None)
+        return _FakeResponse(payload, start)
+
+    return urlopen
+
+
+def test_download_resumes_and_checks_sha256(tmp_path, monkeypatch):
     import hashlib
+    import urllib.request
 
     payload = bytes(range(256)) * 100
     digest = hashlib.sha256(payload).hexdigest()
     seen = []
-
-    def opener(req, timeout):
-        rng = req.headers.get("Range")
-        seen.append(rng)
-        if rng:
-            start = int(rng.split("=")[1].rstrip("-"))
-            return _FakeResponse(payload[start:], status=206)
-        return _FakeResponse(payload)
-
+    monkeypatch.setattr(urllib.request, "urlopen", _server(payload, seen))
     src = ck.WeightSource("t", "w.pth", "idea", "r50", 4, digest, ("http://example.invalid/w.pth",))
     dest = tmp_path / "w.pth"
     (tmp_path / "w.pth.part").write_bytes(payload[:1000])  # an interrupted earlier download
-    ck.download(src, dest, opener=opener, log=lambda m: None)
+    ck.download(src, dest, log=lambda m: None, progress=False)
     assert dest.read_bytes() == payload and seen == ["bytes=1000-"]
     assert not (tmp_path / "w.pth.part").exists()
     # wrong checksum: nothing under the final name
     bad = ck.WeightSource("t", "x.pth", "idea", "r50", 4, "0" * 64, ("http://example.invalid/x.pth",))
-    with pytest.raises(DataError, match="sha256"):
-        ck.download(bad, tmp_path / "x.pth", opener=opener, log=lambda m: None)
+    with pytest.raises(DataError, match="SHA-256 mismatch"):
+        ck.download(bad, tmp_path / "x.pth", log=lambda m: None, progress=False)
     assert not (tmp_path / "x.pth").exists()
+    # a malformed digest is refused before any request
+    seen.clear()
+    with pytest.raises(DataError, match="weight source 'y': sha256 'abc' is not a SHA-256 digest"):
+        ck.download(ck.WeightSource("y", "y.pth", "idea", "r50", 4, "abc", ("http://example.invalid/y.pth",)),
+                    tmp_path / "y.pth", log=lambda m: None, progress=False)
+    assert seen == []
     # a source with no direct URL says where to get it
     with pytest.raises(DataError, match="drive.google.com"):
         ck.download("idea_r50_4scale", tmp_path / "c.pth", log=lambda m: None)
+
+
+def test_download_finishes_a_part_that_is_already_complete(tmp_path, monkeypatch):
+    # killed after the last byte but before the rename: the resume asks for bytes past the end,
+    # which a server answers with 416; the part is then checked and renamed, not refused forever
+    import hashlib
+    import urllib.request
+
+    payload = bytes(range(256)) * 40
+    seen = []
+    monkeypatch.setattr(urllib.request, "urlopen", _server(payload, seen))
+    src = ck.WeightSource("t", "w.pth", "idea", "r50", 4, hashlib.sha256(payload).hexdigest(),
+                          ("http://example.invalid/w.pth",))
+    (tmp_path / "w.pth.part").write_bytes(payload)
+    ck.download(src, tmp_path / "w.pth", log=lambda m: None, progress=False)
+    assert (tmp_path / "w.pth").read_bytes() == payload and seen == [f"bytes={len(payload)}-"]
+    assert not (tmp_path / "w.pth.part").exists()
 
 
 def test_unsafe_pickle_is_refused(tmp_path):

@@ -265,7 +265,7 @@ def test_error_analysis_benchmark_reports_every_table_on_an_index(checkpoint, te
                        "--top-n", "3"]) == 0
     assert json.loads(out.read_text())["breakdown"]["n_pred"] == 3 * len(index)
     assert bench.main(["--checkpoint", str(checkpoint), "--index", str(test_index), "--json", str(out),
-                       "--score-threshold", "1.01"]) == 0
+                       "--score-threshold", "1.0"]) == 0
     assert json.loads(out.read_text())["breakdown"]["n_pred"] == 0
     printed = capsys.readouterr().out
     assert "| model |" in printed and "| top K |" in printed and "false positives" in printed

@@ -7,8 +7,6 @@ so a flag cannot record or apply a setting the file would refuse. They run befor
 
 from __future__ import annotations
 
-import math
-
 from ..io import ConfigError
 
 #: The end of every ``--set`` help (yopo.config.parse_override / load_params).
@@ -16,16 +14,28 @@ SET_HELP = ("(repeatable; the value is YAML; a mapping merges into the section a
             "--set 'train={epochs: 1}' changes train.epochs only)")
 
 
+def _check_selection(**setting: object) -> None:
+    """:func:`yopo.postprocess.check_selection` (the one rule for library callers, params and flags)
+    on one flag, as a ConfigError naming it."""
+    from ..postprocess import check_selection  # torch: imported only when a command checks a flag
+
+    option = setting.pop("option")
+    try:
+        check_selection(**setting, names=dict.fromkeys(setting, option))
+    except ValueError as exc:
+        raise ConfigError(str(exc)) from None
+
+
 def check_top_n(value: int | None, option: str = "--top-n") -> None:
     """Refuse a detection count below 1 (0 or -3 would silently mean "keep all")."""
-    if value is not None and value < 1:
-        raise ConfigError(f"{option} {value}: must be at least 1 (detections kept per image)")
+    if value is not None:
+        _check_selection(top_n=value, option=option)
 
 
 def check_score(value: float | None, option: str = "--score-threshold") -> None:
     """Refuse a score threshold that is NaN, infinite or outside [0, 1] (scores are probabilities)."""
-    if value is not None and not (math.isfinite(value) and 0.0 <= value <= 1.0):
-        raise ConfigError(f"{option} {value}: must be a score in [0, 1]")
+    if value is not None:
+        _check_selection(score_threshold=value, option=option)
 
 
 def check_count(value: int | None, option: str) -> None:

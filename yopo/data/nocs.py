@@ -524,13 +524,18 @@ def process_frame(frame: str, root: Path, source: NocsSource, prep: dict[str, An
         size = s * extents
         where = f"{base}: instance {k['instance_id']}"
         check_pose(np.asarray(R, float), np.asarray(t, float), size, where)
+        try:
+            box_projected = projected_box(R, t, size, K) + 0.5
+        except ValueError as exc:  # a cuboid corner behind the camera: the label's pose is wrong
+            pose_file = pkl_path if source.pose_from == "pickle" else paths["coord.png"]
+            raise DataError(f"{where} (pose from {pose_file}): {exc}") from exc
         instances.append({
             "class_id": k["class_id"], "instance_id": k["instance_id"], "model_id": k["model_id"],
             "R": R, "t": t, "size": size,
             "symmetric": NOCS.is_symmetric(k["class_id"], hv), "handle_visible": bool(hv),
             "box_direct": np.array(k["box"], dtype=np.float64),
             # pixel-edge convention like the mask box: continuous projection + 0.5 (see yopo.data.index)
-            "box_projected": projected_box(R, t, size, K) + 0.5,
+            "box_projected": box_projected,
         })
     return {"status": "kept", "frame": frame, "width": width, "height": height, "K": K,
             "instances": instances, "counts": counts, "notes": notes}

@@ -1,7 +1,8 @@
 """Pinhole camera: projection, back-projection and how intrinsics follow image edits.
 
 Convention: OpenCV camera frame (x right, y down, z forward), pixel (u, v)
-with the centre of the top-left pixel at (0, 0), K = [[fx, 0, cx], [0, fy, cy], [0, 0, 1]].
+with the centre of the top-left pixel at (0, 0), K = [[fx, s, cx], [0, fy, cy], [0, 0, 1]] (skew s,
+0 for every dataset here).
 """
 
 from __future__ import annotations
@@ -22,21 +23,31 @@ def project(points: np.ndarray, K: np.ndarray) -> np.ndarray:
 def backproject(uv: ArrayLike, z: ArrayLike, K: ArrayLike) -> ArrayLike:
     """Paper Eq. (back-projection): t = z K^-1 [u, v, 1]^T, for numpy or torch inputs.
 
-    ``uv`` is (..., 2) pixels, ``z`` (...) depth in metres, ``K`` (3, 3) or
-    broadcastable (..., 3, 3). Returns (..., 3) camera-frame points.
+    ``uv`` is (..., 2) pixels, ``z`` (...) depth in metres or a scalar (broadcast to every
+    point), ``K`` (3, 3) or broadcastable (..., 3, 3), an intrinsic matrix
+    [[fx, s, cx], [0, fy, cy], [0, 0, 1]] whose skew ``s`` is used as :func:`project` uses
+    it. Returns (..., 3) camera-frame points.
     """
+    # K is upper triangular with last row (0, 0, 1), so K^-1 [u, v, 1] is a back substitution:
+    # y_n = (v - cy) / fy, x_n = (u - cx - s y_n) / fx. With s = 0 (every K of the datasets)
+    # it gives the same floats as the skew-free form, so training is unchanged, and it needs no
+    # batched solve on the GPU.
     if isinstance(uv, torch.Tensor):
         K = torch.as_tensor(K, dtype=uv.dtype, device=uv.device)
-        fx, fy, cx, cy = K[..., 0, 0], K[..., 1, 1], K[..., 0, 2], K[..., 1, 2]
         z = torch.as_tensor(z, dtype=uv.dtype, device=uv.device)
-        x = (uv[..., 0] - cx) / fx * z
-        y = (uv[..., 1] - cy) / fy * z
+        fx, fy, cx, cy, skew = K[..., 0, 0], K[..., 1, 1], K[..., 0, 2], K[..., 1, 2], K[..., 0, 1]
+        yn = (uv[..., 1] - cy) / fy
+        x = (uv[..., 0] - cx - skew * yn) / fx * z
+        y = yn * z
+        x, y, z = torch.broadcast_tensors(x, y, z)  # a scalar (or per-image) z for every point
         return torch.stack((x, y, z), dim=-1)
     uv = np.asarray(uv, dtype=np.float64)
     K = np.asarray(K, dtype=np.float64)
     z = np.asarray(z, dtype=np.float64)
-    fx, fy, cx, cy = K[..., 0, 0], K[..., 1, 1], K[..., 0, 2], K[..., 1, 2]
-    return np.stack(((uv[..., 0] - cx) / fx * z, (uv[..., 1] - cy) / fy * z, z), axis=-1)
+    fx, fy, cx, cy, skew = K[..., 0, 0], K[..., 1, 1], K[..., 0, 2], K[..., 1, 2], K[..., 0, 1]
+    yn = (uv[..., 1] - cy) / fy
+    x, y, z = np.broadcast_arrays((uv[..., 0] - cx - skew * yn) / fx * z, yn * z, z)
+    return np.stack((x, y, z), axis=-1)
 
 
 def scale_intrinsics(K: np.ndarray, sx: float, sy: float) -> np.ndarray:

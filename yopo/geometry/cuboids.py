@@ -32,6 +32,18 @@ def projected_corners(R: np.ndarray, t: np.ndarray, size: np.ndarray, K: np.ndar
 
 
 def projected_box(R: np.ndarray, t: np.ndarray, size: np.ndarray, K: np.ndarray) -> np.ndarray:
-    """xyxy 2D box (..., 4) enclosing the projected cuboid corners (all corners must be in front)."""
-    uv = projected_corners(R, t, size, K)
+    """xyxy 2D box (..., 4) enclosing the projected cuboid corners.
+
+    Every corner must lie in front of the camera (z > 0): a corner behind it projects to a
+    mirrored pixel (z = 0 to infinity), so the box would be meaningless. ``ValueError``
+    naming the smallest corner depth (and, for a batch, the first offending box) otherwise.
+    """
+    pts = transform_points(cuboid_corners(size), R, t)
+    depth = pts[..., 2]  # (..., 8)
+    bad = ~(depth > 0)  # NaN fails too
+    if bad.any():
+        where = "" if depth.ndim == 1 else f" (box {tuple(int(i) for i in np.argwhere(bad.any(axis=-1))[0])})"
+        raise ValueError(f"projected_box: smallest cuboid corner depth z = {float(np.min(depth)):.4g} m{where}; "
+                         "every corner must be in front of the camera (z > 0)")
+    uv = project(pts, K)
     return np.concatenate([uv.min(axis=-2), uv.max(axis=-2)], axis=-1)

@@ -21,9 +21,14 @@ def rot6d_to_matrix(d6: torch.Tensor, eps: float = 1e-8) -> torch.Tensor:
     """Map (..., 6) vectors to rotation matrices (..., 3, 3) by Gram-Schmidt.
 
     ``d6[..., :3]`` and ``d6[..., 3:]`` are the unnormalised first and second
-    columns; the result has det +1 and is differentiable everywhere except at
-    degenerate (parallel) inputs.
+    columns a1, a2. The result is a rotation (det +1) unless the input is degenerate:
+    for a1 = 0 (below ``eps``), a2 = 0 or a2 parallel to a1 a column is zero and the
+    matrix is singular (det 0), silently; the gradient stays finite there. Near-parallel
+    inputs lose orthonormality gradually in float32 (max |R^T R - I| about 3e-3 at
+    1e-4 rad between a1 and a2, 3e-2 at 1e-5 rad).
     """
+    # Plain Gram-Schmidt as in Zhou et al.; the cross-product form would be more accurate
+    # near parallel inputs, but changing it would change every training run's trajectory.
     a1, a2 = d6[..., :3], d6[..., 3:6]
     b1 = a1 / a1.norm(dim=-1, keepdim=True).clamp_min(eps)
     a2 = a2 - (b1 * a2).sum(-1, keepdim=True) * b1

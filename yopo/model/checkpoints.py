@@ -27,8 +27,6 @@ from __future__ import annotations
 import os
 import re
 import sys
-import time
-import urllib.request
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any, Callable, Mapping
@@ -36,6 +34,7 @@ from typing import Any, Callable, Mapping
 import torch
 from torch import Tensor, nn
 
+from ..data.download import check_sha256, fetch
 from ..io import DataError, YopoError, atomic_write, file_digest, safe_torch_load, write_json_atomic
 
 __all__ = [
@@ -145,20 +144,23 @@ def download(
     dest: str | os.PathLike,
     url: str | None = None,
     sha256: str | None = None,
-    opener: Callable[..., Any] = urllib.request.urlopen,
     log: Callable[[str], None] = lambda m: print(m, file=sys.stderr),
+    progress: bool = True,
 ) -> Path:
     """Download a declared weight file to ``dest``, resumable and checksummed.
 
-    Bytes go to ``dest + '.part'``; an existing part is resumed with an HTTP Range request (a
-    server that ignores it restarts the file).  The final file appears under ``dest`` only
-    after its SHA-256 matched (when one is known), via an atomic rename.  An existing ``dest``
-    with the right hash is kept.  Sources without a direct URL (the official Google Drive
+    The transfer is :func:`yopo.data.download.fetch`'s (the dataset archives' downloader): bytes go
+    to ``dest + '.part'``, an existing part is resumed with an HTTP Range request guarded by the
+    server's ETag (a part that is already complete is finished, not refused with HTTP 416),
+    dropped connections and 5xx replies are retried, and the file appears under ``dest`` only
+    after its SHA-256 matched (when one is known), via an atomic rename. Each declared URL is
+    tried in turn. An existing ``dest`` with the right hash is kept; one with another hash is an
+    error (it is not silently replaced). Sources without a direct URL (the official Google Drive
     folder) raise :class:`DataError` saying where to put the file by hand.
     """
     src = SOURCES[source] if isinstance(source, str) else source
     dest = Path(dest)
-    want = sha256 or src.sha256
+    want = check_sha256(sha256 or src.sha256, f"weight source {src.name!r}")
     if dest.is_file():
         if want is None or sha256_file(dest) == want:
             log(f"{dest}: present" + (" (sha256 ok)" if want else ""))
@@ -170,57 +172,14 @@ def download(
             f"{src.filename}: no direct download URL for source {src.name!r}; download it by hand from {src.manual} "
             f"and place it at {dest}" + (f" (sha256 {want})" if want else "")
         )
-    dest.parent.mkdir(parents=True, exist_ok=True)
-    part = dest.with_name(dest.name + ".part")
-    last_error: Exception | None = None
+    errors = []
     for u in urls:
         try:
-            _fetch_resumable(u, part, opener, log)
-            break
-        except (OSError, ValueError) as exc:  # urllib errors are OSError subclasses
-            last_error = exc
-            log(f"{u}: {exc}")
-    else:
-        raise DataError(f"{src.filename}: download failed from {', '.join(urls)}: {last_error}")
-    got = sha256_file(part)
-    if want is not None and got != want:
-        part.unlink()
-        raise DataError(f"{src.filename}: sha256 {got} differs from the declared {want}; the partial file was removed")
-    os.replace(part, dest)
-    log(f"{dest}: done (sha256 {got})")
-    return dest
-
-
-def _fetch_resumable(url: str, part: Path, opener: Callable[..., Any], log: Callable[[str], None]) -> None:
-    have = part.stat().st_size if part.exists() else 0
-    req = urllib.request.Request(url, headers={"User-Agent": "yopo-init"})
-    if have:
-        req.add_header("Range", f"bytes={have}-")
-    with opener(req, timeout=60) as resp:
-        status = getattr(resp, "status", 200)
-        if have and status != 206:
-            have = 0  # server ignored the range: start over
-        total = resp.headers.get("Content-Length")
-        total_n = int(total) + have if total is not None else None
-        mode = "ab" if have else "wb"
-        t0, done, last = time.time(), have, 0.0
-        with open(part, mode) as f:
-            while True:
-                block = resp.read(1 << 20)
-                if not block:
-                    break
-                f.write(block)
-                done += len(block)
-                now = time.time()
-                if now - last > 5:
-                    rate = (done - have) / max(now - t0, 1e-6)
-                    eta = f", ETA {((total_n - done) / rate):.0f} s" if total_n and rate > 0 else ""
-                    log(f"{part.name}: {done / 1e6:.1f}" + (f"/{total_n / 1e6:.1f}" if total_n else "") + f" MB, {rate / 1e6:.1f} MB/s{eta}")
-                    last = now
-            f.flush()
-            os.fsync(f.fileno())
-    if total_n is not None and part.stat().st_size != total_n:
-        raise ValueError(f"incomplete download: {part.stat().st_size} of {total_n} bytes (run again to resume)")
+            return fetch(u, dest, want, progress=progress, log=log)
+        except DataError as exc:
+            errors.append(str(exc))
+            log(str(exc))
+    raise DataError(f"{src.filename}: download failed from {', '.join(urls)}: {'; '.join(errors)}")
 
 
 def load_state_dict_file(path: str | os.PathLike) -> dict[str, Tensor]:
@@ -231,17 +190,26 @@ def load_state_dict_file(path: str | os.PathLike) -> dict[str, Tensor]:
         obj = obj["model"]
     if not isinstance(obj, Mapping) or not all(isinstance(v, Tensor) for v in obj.values()):
         raise DataError(f"{path}: no state dict found (expected a dict of tensors or a dict with 'model')")
-    return {(k[7:] if k.startswith("module.") else k): v for k, v in obj.items()}
+    return _strip_module_prefix(obj)
+
+
+def _strip_module_prefix(sd: Mapping[str, Tensor]) -> dict[str, Tensor]:
+    """``sd`` without the ``module.`` prefix that DistributedDataParallel adds to every key."""
+    return {(k[7:] if k.startswith("module.") else k): v for k, v in sd.items()}
 
 
 def detect_layout(sd: Mapping[str, Tensor]) -> str:
+    """'idea', 'detrex' or 'swin_backbone', from the keys only that layout has."""
     if "transformer.level_embed" in sd:
         return "idea"
     if "transformer.level_embeds" in sd:
         return "detrex"
     if any(k.startswith("layers.0.blocks.0.") for k in sd):
         return "swin_backbone"
-    raise DataError("unknown checkpoint layout (neither IDEA DINO, detrex DINO nor a Swin backbone)")
+    first = ", ".join(list(sd)[:3])
+    raise DataError(f"unknown checkpoint layout (neither IDEA DINO, detrex DINO nor a Swin backbone): none of "
+                    f"'transformer.level_embed' (IDEA), 'transformer.level_embeds' (detrex), 'layers.0.blocks.0.*' "
+                    f"(Swin) among its {len(sd)} keys (first: {first or 'none'})")
 
 
 # --------------------------------------------------------------------------- detrex -> IDEA
@@ -323,6 +291,11 @@ def detrex_to_idea(sd: Mapping[str, Tensor], num_dec_layers: int = 6, num_featur
         if new is None:
             ignored.append(key)
             continue
+        is_class_head = re.search(r"class_embed(\.\d+)?\.(weight|bias)$", new) is not None
+        if is_class_head and val.shape[0] != len(COCO_IDS):
+            # the 80 rows go to the COCO ids: another count is not a COCO detrex model
+            raise DataError(f"detrex checkpoint key {key}: {val.shape[0]} class rows, expected {len(COCO_IDS)} "
+                            "(the 80 COCO classes of a detrex COCO model)")
         if new.endswith("class_embed.weight") or re.search(r"class_embed(\.\d+)?\.weight$", new):
             full = val.new_zeros((91, val.shape[1]))
             full[ids] = val
@@ -347,17 +320,64 @@ def detrex_to_idea(sd: Mapping[str, Tensor], num_dec_layers: int = 6, num_featur
 # --------------------------------------------------------------------------- loading / init
 
 
+def _same_values(a: Tensor, b: Tensor) -> bool:
+    """Whether two checkpoint tensors hold the same values (meta tensors: assumed, they have none;
+    a shape mismatch is left to ``load_state_dict``, whose error names the key)."""
+    if a is b or a.is_meta or b.is_meta or a.shape != b.shape:
+        return True
+    if a.dtype != b.dtype:
+        return False
+    if a.device == b.device and a.data_ptr() == b.data_ptr() and a.stride() == b.stride():
+        return True  # one storage, as torch.load gives the aliases of a saved shared head (NaN included)
+    return torch.equal(a, b.to(a.device))
+
+
+def _check_shared_tensors(model: nn.Module, sd: Mapping[str, Tensor]) -> None:
+    """Raise :class:`DataError` when several keys of ``sd`` fill one shared tensor of ``model``
+    with different values.
+
+    A module registered under several names (IDEA DINO's shared class / box heads: every
+    decoder layer index, under ``class_embed.*`` and ``transformer.decoder.class_embed.*``) is one
+    tensor in the model; ``load_state_dict`` copies each key into it in turn, so without this
+    check the last key would win silently and a strict load would still report nothing missing.
+    """
+    groups: dict[int, list[str]] = {}
+    for name, tensor in model.state_dict(keep_vars=True).items():
+        if name in sd:  # the same Parameter object under every alias name (id, not data_ptr: meta has none)
+            groups.setdefault(id(tensor), []).append(name)
+    bad = [(names[0], [n for n in names[1:] if not _same_values(sd[names[0]], sd[n])]) for names in groups.values()]
+    bad = [(first, differ) for first, differ in bad if differ]
+    if bad:
+        first, differ = bad[0]
+        shown = ", ".join(differ[:3]) + (f" (and {len(differ) - 3} more)" if len(differ) > 3 else "")
+        more = f" (so do the keys of {len(bad) - 1} more shared tensor(s))" if len(bad) > 1 else ""
+        raise DataError(
+            f"checkpoint key {first} differs from {shown}, yet they fill one shared tensor of the model{more}: "
+            "the checkpoint has unshared (per-layer) heads (e.g. IDEA DINO trained with dec_pred_class_embed_share / "
+            "dec_pred_bbox_embed_share False); build the model with share_heads=False"
+        )
+
+
 def load_official_into(model: nn.Module, path_or_sd: str | os.PathLike | Mapping[str, Tensor], strict: bool = True) -> dict[str, Any]:
-    """Load an IDEA (or detrex, converted) checkpoint into a DINO of the same configuration."""
-    sd = dict(path_or_sd) if isinstance(path_or_sd, Mapping) else load_state_dict_file(path_or_sd)
+    """Load an IDEA (or detrex, converted) checkpoint into a DINO of the same configuration.
+
+    A DistributedDataParallel ``module.`` prefix is removed (file or mapping). A detrex file
+    loaded into a shared-head model gets layer L-1's heads for every layer, as in
+    :func:`make_init`, with the same ``info['note']``. Otherwise keys that fill one shared
+    tensor must hold equal values (:class:`DataError` naming them: unshared heads).
+    """
+    sd = _strip_module_prefix(path_or_sd) if isinstance(path_or_sd, Mapping) else load_state_dict_file(path_or_sd)
     layout = detect_layout(sd)
     info: dict[str, Any] = {"layout": layout}
     if layout == "detrex":
         n_dec = len(getattr(model, "class_embed", [])) or 6
         sd, conv = detrex_to_idea(sd, n_dec, getattr(model, "num_feature_levels", 4))
         info["ignored"] = conv["ignored"]
+        if getattr(model, "share_heads", True):  # as make_init: a deliberate, reported choice
+            info["note"] = _share_detrex_heads(sd, n_dec)
     elif layout != "idea":
         raise DataError(f"checkpoint layout {layout!r} cannot be loaded into a detector")
+    _check_shared_tensors(model, sd)
     res = model.load_state_dict(sd, strict=strict)
     info["missing"], info["unexpected"] = list(res.missing_keys), list(res.unexpected_keys)
     return info
@@ -396,6 +416,8 @@ def init_from_coco(
       (class heads, ``label_enc``), which keep the model's fresh init (``reinitialised``);
     * ``transformer.tgt_embed.weight`` with more source rows -> first Q rows (``reduced``);
     * any other shape mismatch -> error naming the key (nothing is half-loaded);
+    * source keys that fill one shared tensor of the model (the shared heads) with different
+      values -> error naming them (the checkpoint has unshared heads; nothing is loaded);
     * keys of the model absent from the source -> ``new`` (e.g. the pose head);
     * source keys the model lacks -> ``ignored``.
     """
@@ -426,6 +448,7 @@ def init_from_coco(
             raise DataError(f"{key}: shape {tuple(sval.shape)} in the COCO checkpoint, {tuple(tval.shape)} in the model; "
                             "the backbone / scales / widths of params.yaml must match the checkpoint")
     report.ignored = [k for k in source_sd if k not in target]
+    _check_shared_tensors(model, update)  # e.g. per-layer box heads into the shared head
     model.load_state_dict(update, strict=False)
     return report
 
