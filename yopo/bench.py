@@ -236,10 +236,7 @@ def benchmark_model(
 
     if batch_size < 1 or images < batch_size:
         raise ConfigError(f"bench: need images >= batch_size >= 1 (images={images}, batch_size={batch_size})")
-    try:
-        dev = resolve_device(device)
-    except RuntimeError as exc:  # torch.device("gpu"): not a device string
-        raise ConfigError(f"--device {device}: not a torch device; use auto, cpu, cuda or cuda:N") from exc
+    dev = resolve_device(device)  # a ConfigError naming --device for "gpu" or CUDA without CUDA
     torch.manual_seed(0)
     model = build_model(params, num_classes=num_classes).to(dev).eval()
     width, height = int(input_size[0]), int(input_size[1])

@@ -384,6 +384,20 @@ def _pid_alive(pid: int) -> bool:
     return True
 
 
+# --------------------------------------------------------------------------- devices
+
+
+def parse_device(spec: str, option: str = "--device") -> Any:
+    """``torch.device(spec)``, with a string torch cannot read (``gpu``) as a :class:`ConfigError`
+    naming ``option`` (torch's RuntimeError would be a traceback). ``auto`` is the caller's to resolve."""
+    import torch  # here: yopo.io is imported by commands that never need torch
+
+    try:
+        return torch.device(spec)
+    except (RuntimeError, TypeError):
+        raise ConfigError(f"{option} {spec}: not a torch device; use auto, cpu, cuda or cuda:N") from None
+
+
 # --------------------------------------------------------------------------- input paths
 
 

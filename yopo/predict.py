@@ -29,7 +29,7 @@ import numpy as np
 import torch
 
 from .categories import CAMERA_INTRINSICS, CATEGORY_SETS, HOUSECAT, NOCS, REAL_INTRINSICS, CategorySet, intrinsics_matrix
-from .io import ConfigError, DataError, expand_paths, safe_torch_load, write_json_atomic
+from .io import ConfigError, DataError, expand_paths, parse_device, safe_torch_load, write_json_atomic
 from .postprocess import PostprocessOptions
 
 __all__ = [
@@ -106,10 +106,11 @@ def read_rgb(path: str | Path) -> np.ndarray:
 
 
 def resolve_device(device: str = "auto") -> torch.device:
-    """``auto``: the first CUDA device when there is one, else the CPU."""
+    """``auto``: the first CUDA device when there is one, else the CPU; a string torch cannot read
+    or CUDA on a machine without it is a :class:`ConfigError` naming ``--device``."""
     if device == "auto":
         return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    dev = torch.device(device)
+    dev = parse_device(device)
     if dev.type == "cuda" and not torch.cuda.is_available():
         raise ConfigError(f"--device {device}: CUDA is not available on this machine (use cpu or auto)")
     return dev
@@ -327,10 +328,10 @@ def predict_index(
 
     index_dir = Path(index_dir)
     if not (index_dir / "meta.json").is_file():
-        raise DataError(
-            f"{index_dir}: annotation index not found; build it with `snakemake {index_dir} -j2` "
-            "(workflow/rules/data.smk downloads and prepares the dataset)"
-        )
+        # a Snakemake target only for the rules' own index folders (results/index/<name>)
+        how = (f"`snakemake {index_dir} -j2` (workflow/rules/data.smk downloads and prepares the dataset)"
+               if index_dir.parent.as_posix().endswith("results/index") else "`python -m yopo prepare --out DIR`")
+        raise DataError(f"{index_dir}: annotation index not found; build it with {how}")
     index = load_index(index_dir)
     if index.category_set.name != predictor.categories.name:
         raise DataError(

@@ -12,7 +12,7 @@ from typing import Any, Mapping, Sequence
 
 import numpy as np
 
-from .categories import NOCS, CAMERA_INTRINSICS, REAL_INTRINSICS, CategorySet, intrinsics_matrix
+from .categories import NOCS, CategorySet, intrinsics_matrix
 from .geometry.cuboids import CUBOID_EDGES, cuboid_corners, transform_points
 from .io import DataError, write_bytes_atomic
 
@@ -22,21 +22,35 @@ AXIS_COLORS = ((0, 0, 255), (0, 255, 0), (255, 0, 0))  # x, y, z in BGR
 
 
 def parse_intrinsics(text: str | Sequence[float] | np.ndarray) -> np.ndarray:
-    """K from ``"real"``, ``"camera"``, ``"fx,fy,cx,cy"`` or a 3x3 / 4-vector."""
+    """K from a 3x3 / 4-vector, or from the ``--intrinsics`` text of :func:`yopo.predict.parse_intrinsics`
+    (``real``, ``camera``, ``fx,fy,cx,cy`` or a K file): one parser, one check that K is a pinhole matrix."""
     if isinstance(text, str):
-        if text.lower() == "real":
-            return intrinsics_matrix(*REAL_INTRINSICS)
-        if text.lower() == "camera":
-            return intrinsics_matrix(*CAMERA_INTRINSICS)
-        try:
-            vals = [float(v) for v in text.split(",")]
-        except ValueError:
-            vals = []
-        if len(vals) != 4:
-            raise DataError(f"intrinsics: expected real, camera or fx,fy,cx,cy, got {text!r}")
-        return intrinsics_matrix(*vals)
+        from .predict import parse_intrinsics as parse  # torch: imported only when a K is parsed from text
+
+        return parse(text)
     a = np.asarray(text, dtype=np.float64)
     return a if a.shape == (3, 3) else intrinsics_matrix(*a.reshape(4))
+
+
+def index_intrinsics(records: Sequence[Mapping[str, Any]], index_dir: str | Path) -> list[dict[str, Any]]:
+    """``records`` with ``K`` (3x3) of each image from the annotation index ``index_dir``.
+
+    For result files without K (community pickles; ``yopo predict``'s ``.npz`` stores each image's
+    K), the test index the predictions were made on gives each image its camera (CAMERA25,
+    HouseCat6D and resized synthetic sets are not REAL's 640x480); it replaces a stored K. An
+    image that the index lacks raises :class:`DataError` naming both.
+    """
+    from .data.index import load_index
+
+    index = load_index(index_dir)
+    Ks = dict(zip((str(im["image_id"]) for im in index.images), index.arrays["K"]))
+    out = []
+    for rec in records:
+        K = Ks.get(str(rec["image_id"]))
+        if K is None:
+            raise DataError(f"{index_dir}: image {rec['image_id']!r} of the predictions is not in this index")
+        out.append({**rec, "K": np.asarray(K, dtype=np.float64)})
+    return out
 
 
 def _project(points: np.ndarray, K: np.ndarray) -> np.ndarray:
@@ -115,11 +129,14 @@ def write_png(path: str | Path, image: np.ndarray) -> None:
 
 
 def write_examples(records: Sequence[Mapping[str, Any]], image_root: str | Path, out_dir: str | Path, count: int,
-                   K: np.ndarray, categories: CategorySet = NOCS, score_threshold: float = 0.3,
+                   K: np.ndarray | None = None, categories: CategorySet = NOCS, score_threshold: float = 0.3,
                    image_ids: Sequence[str] | None = None) -> list[Path]:
     """Draw ``count`` records (evenly spread, or those named in ``image_ids``) into ``out_dir``.
 
-    Records whose image is not found under ``image_root`` are skipped. Returns written paths.
+    Each record is drawn with its own ``K`` when it has one (``yopo predict``'s records,
+    :func:`index_intrinsics`), else with ``K``; its image is its ``image_path`` when it has one,
+    else looked up under ``image_root`` (:func:`find_image`; records whose image is not found
+    are skipped). Returns the written paths, ``<image_id>_cuboids.png``.
     """
     import cv2
 
@@ -137,7 +154,10 @@ def write_examples(records: Sequence[Mapping[str, Any]], image_root: str | Path,
         chosen = [records[i] for i in idx]
     written = []
     for rec in chosen:
-        path = find_image(image_root, str(rec["image_id"]))
+        rec_K = rec.get("K")
+        if rec_K is None and K is None:
+            raise DataError(f"image {rec['image_id']!r}: no intrinsics (the record has no K and none was given)")
+        path = Path(rec["image_path"]) if rec.get("image_path") else find_image(image_root, str(rec["image_id"]))
         if path is None:
             continue
         img = cv2.imread(str(path), cv2.IMREAD_COLOR)
@@ -145,6 +165,6 @@ def write_examples(records: Sequence[Mapping[str, Any]], image_root: str | Path,
             raise DataError(f"{path}: not a readable image")
         name = str(rec["image_id"]).replace("/", "_").replace("\\", "_") + "_cuboids.png"
         target = out_dir / name
-        write_png(target, draw_record(img, rec, K, score_threshold, categories))
+        write_png(target, draw_record(img, rec, K if rec_K is None else np.asarray(rec_K), score_threshold, categories))
         written.append(target)
     return written

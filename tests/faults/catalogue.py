@@ -114,7 +114,7 @@ CATALOGUE: tuple[Fault, ...] = (
     Fault("results_duplicate_image", "results", "duplicate image ids (the same image in two result pickles)",
           "evaluate", "`<pkl>: image '<id>' appears twice (also in <pkl>)`", ("twice",)),
     Fault("results_top_n_below_one", "results", "`--top-n -3` (a negative slice bound would drop detections)",
-          "evaluate", "`--top-n -3: must be at least 1 (detections kept per image)`", ("at least 1",)),
+          "evaluate", "`--top-n -3: must be an integer, at least 1 (detections kept per image)`", ("at least 1",)),
     Fault("results_code_execution", "results", "result pickle whose `__reduce__` would run `os.system`", "evaluate",
           "`<pkl>: refused to unpickle global posix.system (result pickles may contain only ...)`",
           ("refused to unpickle global", "system")),
@@ -135,6 +135,10 @@ CATALOGUE: tuple[Fault, ...] = (
           "`--intrinsics '0,591,320,240': not a pinhole K (fx, fy > 0, last row 0 0 1): ...`", ("--intrinsics", "fx")),
     Fault("predict_truncated_image", "predict", "truncated input image", "predict",
           "`<img>: missing, unreadable or not an image`", ("unreadable",)),
+    # ----------------------------------------------------------------- outputs
+    Fault("data_out_not_an_index", "data", "`--out` an existing folder that is not an index (it would be replaced)",
+          "prepare", "`<out>: exists and is not an annotation index (no meta.json); refusing to replace it`",
+          ("not an annotation index",)),
 )
 
 

@@ -536,6 +536,14 @@ def _(ws, tmp):
     return Case(argv, [str(p)], [tmp / "preds.json"])
 
 
+@builder("data_out_not_an_index")
+def _(ws, tmp):
+    out = tmp / "idx"  # a user's folder: writing an index there would replace it as a whole
+    out.mkdir()
+    (out / "notes.txt").write_text("keep", encoding="utf-8")
+    return Case(_prepare_argv(ws, ws.data, tmp), [str(out)])
+
+
 # --------------------------------------------------------------------------- the tests
 
 

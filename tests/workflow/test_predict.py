@@ -226,6 +226,7 @@ def test_cli_index_mode_writes_evaluation_records(checkpoint, test_index, tmp_pa
         assert np.array_equal(r["gt_class_ids"], index[i].class_id)
         assert np.allclose(r["gt_t"], index[i].t) and np.allclose(r["gt_size"], index[i].size)
         assert len(r["pred_scores"]) == 7
+        assert np.array_equal(r["K"], index[i].K)  # each image's camera, for drawing the file later
     assert len(list((tmp_path / "viz").glob("*.png"))) == 2
 
 

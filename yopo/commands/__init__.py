@@ -2,10 +2,14 @@
 
 The helpers here check command-line values that the params schema checks for the same
 settings in the file (``evaluation.top_n >= 1``, ``evaluation.score_threshold`` in [0, 1]),
-so a flag cannot record or apply a setting the file would refuse. They run before any work.
+so a flag cannot record or apply a setting the file would refuse, range checks of the other
+numeric flags, and a check that an output path can be written. They run before any work.
 """
 
 from __future__ import annotations
+
+import math
+from pathlib import Path
 
 from ..io import ConfigError
 
@@ -42,3 +46,30 @@ def check_count(value: int | None, option: str) -> None:
     """Refuse a negative count (a negative slice bound would drop items from the end)."""
     if value is not None and value < 0:
         raise ConfigError(f"{option} {value}: must be 0 or more")
+
+
+def check_min(value: float | None, option: str, minimum: float, *, strict: bool = False) -> None:
+    """Refuse a flag value below ``minimum`` (or at it, with ``strict``), NaN or infinite; None: not given."""
+    if value is None:
+        return
+    if not math.isfinite(value) or value < minimum or (strict and value == minimum):
+        bound = f"more than {minimum:g}" if strict else f"at least {minimum:g}"
+        raise ConfigError(f"{option} {value}: must be {bound}")
+
+
+def check_output(path: str | None, option: str = "--out", *, folder: bool = False) -> None:
+    """Refuse an output path that cannot be written before any work: for a file, an existing folder;
+    for a folder, an existing file; for either, a parent that is a file (the atomic rename or the
+    mkdir would otherwise fail with a traceback once the work is done). None: not given."""
+    if path is None:
+        return
+    p = Path(path)
+    if p.is_dir() and not folder:
+        raise ConfigError(f"{option} {path}: is a folder; give a file path")
+    if folder and p.exists() and not p.is_dir():
+        raise ConfigError(f"{option} {path}: is a file; give a folder")
+    for parent in p.parents:  # the nearest existing ancestor must be a folder
+        if parent.exists():
+            if not parent.is_dir():
+                raise ConfigError(f"{option} {path}: {parent} is a file, not a folder")
+            break

@@ -39,6 +39,7 @@ def _log(msg: str) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    from . import check_min, check_output
     from .. import bench
 
     from ..config import load_params
@@ -48,6 +49,8 @@ def run(args: argparse.Namespace) -> int:
         raise ConfigError(f"--images {args.images} must be >= 1 and --warmup {args.warmup} >= 0")
     if min(args.input_size) < 1:
         raise ConfigError(f"--input-size {args.input_size[0]} {args.input_size[1]}: width and height must be >= 1")
+    check_min(args.num_classes, "--num-classes", 1)
+    check_output(args.out)
     res = bench.benchmark_model(params, args.images, args.warmup, args.input_size, args.batch_size, args.device,
                                 args.num_classes, args.amp, args.label, _log)
     ms = res["ms_per_image"]

@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 
 from ..data.download import archive_entry, check_sha256, extract, fetch, load_sources, pack_synthetic
+from ..io import ConfigError
 
 HELP = "Download a dataset archive (resume, SHA-256 check, atomic) or, with --extract, safely extract one."
 
@@ -32,21 +33,25 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    from . import check_min
+
+    check_min(args.retries, "--retries", 0)
+    check_min(args.timeout, "--timeout", 0, strict=True)  # 0 makes the socket non-blocking: a cryptic EINPROGRESS
     if args.pack:
         if not (args.flavour and args.out):
-            raise SystemExit("--pack needs --flavour and --out (the folder for the archives and manifest.yaml)")
+            raise ConfigError("--pack needs --flavour and --out (the folder for the archives and manifest.yaml)")
         print(f"wrote {pack_synthetic(args.pack, args.flavour, args.out)}")
         return 0
     entry = {}
     if args.sources:
         if not (args.dataset and args.archive):
-            raise SystemExit("--sources needs --dataset and --archive")
+            raise ConfigError("--sources needs --dataset and --archive")
         # extraction needs no URL: the HouseCat6D archives (url: null) are placed by hand
         entry = archive_entry(load_sources(args.sources), args.dataset, args.archive, args.sources,
                               need_url=not args.extract)
     if args.extract:
         if not args.dest:
-            raise SystemExit("--extract needs --dest")
+            raise ConfigError("--extract needs --dest")
         subdir = args.subdir or entry.get("dest", "")
         strip = not args.no_strip and entry.get("strip", True)
         info = extract(args.extract, args.dest, subdir, strip=bool(strip), marker=args.marker)
@@ -56,6 +61,6 @@ def run(args: argparse.Namespace) -> int:
     given = args.sha256 not in (None, "", "null", "None")
     sha = check_sha256(args.sha256, "--sha256") if given else entry.get("sha256")
     if not url or not args.out:
-        raise SystemExit("download needs --url (or --sources/--dataset/--archive) and --out")
+        raise ConfigError("download needs --url (or --sources/--dataset/--archive) and --out")
     fetch(url, args.out, sha, retries=args.retries, timeout=args.timeout, progress=not args.no_progress)
     return 0

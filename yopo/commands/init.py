@@ -3,11 +3,12 @@
 from __future__ import annotations
 
 import argparse
+from pathlib import Path
 
-from . import SET_HELP
+from . import SET_HELP, check_output
 from ..categories import CATEGORY_SETS
 from ..config import DEFAULT_PARAMS, load_params
-from ..io import YopoError
+from ..io import ConfigError, YopoError
 
 HELP = ("Download a declared COCO-DINO checkpoint (--fetch), or write the YOPO init checkpoint "
         "(COCO-DINO -> K classes, Q queries, or --from-scratch) and its JSON report.")
@@ -49,6 +50,10 @@ def run(args: argparse.Namespace) -> int:
         return 0
     if not args.out:
         raise YopoError("--out is required (or use --fetch / --list)")
+    if ck.report_path_for(args.out) == Path(args.out):  # X.json: the report would overwrite the checkpoint
+        raise ConfigError(f"--out {args.out}: the report goes to <out>.json, so the checkpoint cannot be a .json "
+                          "file (use e.g. .pth)")
+    check_output(args.out)
     params = load_params(args.params, variant=args.variant, overrides=args.overrides)
     model_p = params["model"]
     source = "scratch" if args.from_scratch else args.source

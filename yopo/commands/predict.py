@@ -6,7 +6,8 @@ Two modes:
   [--viz DIR]`` (folders are expanded; one camera for all images);
 * test index (the Snakemake ``predict`` rule): ``python -m yopo predict --index results/index/real275_test
   --checkpoint C --out preds.npz [--viz DIR --viz-max 4]`` writes the evaluation records
-  (GT + predictions) that ``python -m yopo evaluate`` reads.
+  (GT + predictions) that ``python -m yopo evaluate`` reads; its PNGs are ``yopo viz``'s
+  (:func:`yopo.viz.write_examples`: evenly spread images, ``evaluation.viz_score_threshold``).
 """
 
 from __future__ import annotations
@@ -52,7 +53,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="NMS only between detections of one class (default evaluation.nms_class_wise)")
     parser.add_argument("--categories", default=None, choices=["nocs", "housecat"],
                         help="category set of the model (default: recorded in the checkpoint or by class count)")
-    parser.add_argument("--limit", type=int, default=None, help="index mode: only the first N images (smoke tests)")
+    parser.add_argument("--limit", type=int, default=None,
+                        help="index mode: only the first N images, N >= 1 (smoke tests)")
 
 
 def _log(msg: str) -> None:
@@ -60,7 +62,7 @@ def _log(msg: str) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from . import check_count, check_score, check_top_n
+    from . import check_count, check_min, check_output, check_score, check_top_n
     from .. import predict as P
 
     if args.batch_size < 1:
@@ -70,7 +72,9 @@ def run(args: argparse.Namespace) -> int:
     if args.nms_iou is not None and not (math.isfinite(args.nms_iou) and 0.0 <= args.nms_iou < 1.0):
         raise ConfigError(f"--nms-iou {args.nms_iou}: must be a 2D IoU in (0, 1), or 0 for no NMS")
     check_count(args.viz_max, "--viz-max")
-    check_count(args.limit, "--limit")
+    check_min(args.limit, "--limit", 1)  # 0 would write an empty predictions file
+    check_output(args.out)
+    check_output(args.viz, "--viz", folder=True)
     if bool(args.images) == bool(args.index):
         raise ConfigError("give either image files/folders or --index DIR (not both, not neither)")
     if args.images and args.intrinsics is None:
@@ -99,17 +103,15 @@ def run(args: argparse.Namespace) -> int:
     from ..evaluation.io import write_predictions
 
     records, index = P.predict_index(predictor, args.index, args.batch_size, args.limit, _log)
-    write_predictions(args.out, [{k: v for k, v in r.items() if k not in ("image_path", "K")} for r in records],
+    write_predictions(args.out, [{k: v for k, v in r.items() if k != "image_path"} for r in records],
                       predictor.categories)
     if args.viz:
-        Path(args.viz).mkdir(parents=True, exist_ok=True)
+        from ..viz import write_examples
+
+        Path(args.viz).mkdir(parents=True, exist_ok=True)  # the rule's directory() output, even with no PNG
         n_viz = 4 if args.viz_max is None else args.viz_max
-        for r in records[:n_viz]:
-            img = P.read_rgb(r["image_path"])
-            det = {"class_ids": r["pred_class_ids"], "scores": r["pred_scores"], "boxes": r["pred_boxes"],
-                   "R": r["pred_R"], "t": r["pred_t"], "size": r["pred_size"]}
-            gt = {"R": r["gt_R"], "t": r["gt_t"], "size": r["gt_size"]}
-            name = r["image_id"].replace("/", "_") + ".png"
-            P.write_viz(args.viz, name, P.draw_detections(img, det, r["K"], predictor.categories, gt=gt))
+        viz_threshold = (predictor.params.get("evaluation") or {}).get("viz_score_threshold", 0.3)
+        # each record carries its image_path and K (the index's), so no image root or camera is needed
+        write_examples(records, index.root, args.viz, n_viz, None, predictor.categories, viz_threshold)
     _log(f"predict: {len(records)} images of {args.index} -> {args.out}")
     return 0

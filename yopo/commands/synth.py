@@ -6,7 +6,7 @@ import argparse
 import json
 
 from . import SET_HELP
-from ..config import DEFAULT_PARAMS, load_params
+from ..config import DEFAULT_PARAMS, load_params, validate_params, without_keys
 from ..data.synthetic import FLAVOURS, SPLITS, generate_dataset, options_from_params
 
 HELP = ("Generate a synthetic NOCS-format dataset (REAL-like or CAMERA-like flavour: images, masks, "
@@ -34,8 +34,25 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--quiet", action="store_true", help="no progress lines")
 
 
+def _check_flags(params: dict, args: argparse.Namespace) -> None:
+    """The schema's checks of the settings ``--num/--seed/--width/--height`` replace, as errors naming the
+    flag and the setting (``--seed -1: data.synthetic.seed: -1 is less than the minimum of 0``)."""
+    flags = {"--num": (args.flavour, args.split, args.num), "--seed": ("seed", args.seed),
+             "--width": ("width", args.width), "--height": ("height", args.height)}
+    for flag, (*keys, value) in flags.items():
+        if value is None:
+            continue
+        candidate = without_keys(params, ["_variant"])  # a copy, without load_params' bookkeeping key
+        section = candidate["data"]["synthetic"]
+        for key in keys[:-1]:
+            section = section[key]
+        section[keys[-1]] = value
+        validate_params(candidate, f"{flag} {value}")
+
+
 def run(args: argparse.Namespace) -> int:
     params = load_params(args.params, variant=args.variant, overrides=args.overrides)
+    _check_flags(params, args)
     syn = params["data"]["synthetic"]
     num = args.num if args.num is not None else syn[args.flavour][args.split]
     summary = generate_dataset(

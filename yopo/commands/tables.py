@@ -3,13 +3,14 @@
 Reads the metrics files named in :data:`yopo.evaluation.tables.TABLE_TARGETS` (relative to
 ``--metrics-dir``: e.g. ``real275_swinl.json``, ``ablation/table3_components/<variant>.json``,
 ``bench/inference_r50.json``) and writes ``<table>.md``, ``.csv``, ``.tex`` and an index
-``tables.md`` into ``--out``. Rows whose file is missing say "not run". ``--list`` prints the
-row -> file mapping instead.
+``tables.md`` into ``--out``. Rows whose file is missing say "not run"; a missing ``--metrics-dir``
+is an error. ``--list`` prints the row -> file mapping instead.
 """
 
 from __future__ import annotations
 
 import argparse
+from pathlib import Path
 
 HELP = "Render the paper's tables (Markdown, CSV, LaTeX) from metrics files, with the published numbers."
 
@@ -28,6 +29,13 @@ def run(args: argparse.Namespace) -> int:
             for label, rel in targets:
                 print(f"{name}\t{label}\t{rel}")
         return 0
+    from . import check_output
+    from ..io import DataError
+
+    # a mistyped folder would give every row "not run" and exit 0 (the rules always pass an existing one)
+    if not Path(args.metrics_dir).is_dir():
+        raise DataError(f"--metrics-dir {args.metrics_dir}: folder not found")
+    check_output(args.out, folder=True)
     written = render_tables(args.metrics_dir, args.out)
     print(f"{args.out}: {sum(len(v) for v in written.values())} files ({', '.join(k for k in written if k != 'all')})")
     return 0

@@ -32,8 +32,6 @@ from __future__ import annotations
 
 import json
 import os
-import shutil
-import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Iterator, Sequence
@@ -41,7 +39,7 @@ from typing import Any, Iterator, Sequence
 import numpy as np
 
 from ..categories import CATEGORY_SETS, CategorySet
-from ..io import DataError, atomic_write, read_json, write_json_atomic
+from ..io import DataError, atomic_directory, atomic_write, read_json, write_json_atomic
 
 FORMAT_VERSION = 1
 
@@ -181,13 +179,16 @@ class IndexBuilder:
         self._counts.append(len(instances))
 
     def write(self, out_dir: str | os.PathLike, report: dict[str, Any] | None = None) -> Path:
-        """Write the index folder (and ``report.json``) to ``out_dir`` atomically; return its path."""
+        """Write the index folder (and ``report.json``) to ``out_dir`` atomically; return its path.
+
+        An existing index there is replaced as a whole; any other existing path is refused
+        (:func:`check_index_out`).
+        """
         out_dir = Path(out_dir)
         if not self._images:
             raise DataError(f"{out_dir}: refusing to write an empty index ({self.dataset} {self.split})")
-        out_dir.parent.mkdir(parents=True, exist_ok=True)
-        tmp = Path(tempfile.mkdtemp(prefix=f".{out_dir.name}.", suffix=".tmp", dir=out_dir.parent))
-        try:
+        check_index_out(out_dir)
+        with atomic_directory(out_dir) as tmp:
             M = self.num_instances
             arrays = {
                 "K": np.stack(self._K).astype(np.float64),
@@ -226,23 +227,15 @@ class IndexBuilder:
             write_json_atomic(tmp / "meta.json", meta)
             if report is not None:
                 write_json_atomic(tmp / "report.json", report)
-            _replace_dir(tmp, out_dir)
-        except BaseException:
-            shutil.rmtree(tmp, ignore_errors=True)
-            raise
         return out_dir
 
 
-def _replace_dir(tmp: Path, final: Path) -> None:
-    """Rename ``tmp`` to ``final``; an existing ``final`` is moved aside first and then deleted."""
-    old = None
-    if final.exists():
-        old = final.parent / f".{final.name}.old.{os.getpid()}"
-        shutil.rmtree(old, ignore_errors=True)
-        os.replace(final, old)
-    os.replace(tmp, final)
-    if old is not None:
-        shutil.rmtree(old, ignore_errors=True)
+def check_index_out(out_dir: str | os.PathLike) -> None:
+    """Refuse an existing ``out_dir`` that is not an annotation index (no ``meta.json``): writing
+    an index replaces the folder as a whole, so a user's folder or file there would be deleted."""
+    out_dir = Path(out_dir)
+    if (out_dir.exists() or out_dir.is_symlink()) and not (out_dir / "meta.json").is_file():
+        raise DataError(f"{out_dir}: exists and is not an annotation index (no meta.json); refusing to replace it")
 
 
 def check_pose(R: np.ndarray, t: np.ndarray, size: np.ndarray, where: str, atol: float = 1e-3) -> None:

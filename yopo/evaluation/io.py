@@ -29,7 +29,8 @@ concatenated: ``format`` = ``"yopo-predictions"``, ``version`` = 1, ``categories
 category set), ``image_ids`` (n,), ``gt_offsets``/``pred_offsets`` (n+1,) row offsets per
 image, and the per-instance arrays ``gt_class_ids, gt_R, gt_t, gt_size,
 gt_handle_visibility, pred_class_ids, pred_scores, pred_R, pred_t, pred_size`` and optional
-``pred_boxes``.
+``pred_boxes``, and optional ``K`` (n, 3, 3), each image's camera matrix (written when every
+record has one, as ``yopo predict --index`` records do; ``yopo viz`` draws with it).
 
 Community result pickles (NOCS ``detect_eval.py``, object-deformnet, DMSR)
 ---------------------------------------------------------------------------
@@ -97,6 +98,16 @@ def _array(rec: Mapping[str, Any], key: str, n: int | None, where: str, dtype=np
     return a.astype(dtype) if dtype is not None else a
 
 
+def _intrinsics(value: Any, where: str) -> np.ndarray:
+    """A record's optional camera matrix ``K`` (3, 3): finite, positive focal lengths, last row 0 0 1."""
+    K = np.asarray(value, dtype=np.float64)
+    if K.shape != (3, 3) or not np.isfinite(K).all() or K[0, 0] <= 0 or K[1, 1] <= 0 or not np.array_equal(
+            K[2], [0.0, 0.0, 1.0]):
+        raise DataError(f"{where}: field K must be a finite 3x3 camera matrix with positive focal lengths and last "
+                        f"row 0 0 1, got {K.tolist() if K.size <= 9 else K.shape}")
+    return K
+
+
 def validate_record(rec: Mapping[str, Any], categories: CategorySet = NOCS, index: int | None = None,
                     source: str | None = None, check_values: bool = True) -> dict[str, Any]:
     """Check one record and return it with arrays of canonical shapes/dtypes (see module doc).
@@ -125,6 +136,8 @@ def validate_record(rec: Mapping[str, Any], categories: CategorySet = NOCS, inde
         out["pred_scores"] = out["pred_scores"].astype(np.float64)
     if rec.get("pred_boxes") is not None:
         out["pred_boxes"] = _array(rec, "pred_boxes", n_pred, where, np.float64, check_values)
+    if rec.get("K") is not None:
+        out["K"] = _intrinsics(rec["K"], where)
     if check_values:
         _check_values([out], categories, [where])
     for prefix in ("gt", "pred"):
@@ -217,6 +230,9 @@ def write_predictions(path: str | os.PathLike, records: Sequence[Mapping[str, An
         arrays["pred_boxes"] = np.concatenate([
             r["pred_boxes"] if r.get("pred_boxes") is not None else np.full((len(r["pred_class_ids"]), 4), np.nan)
             for r in recs])
+    if recs and all("K" in r for r in recs):
+        # each image's camera, so that drawing the file later needs no --intrinsics (any dataset, any size)
+        arrays["K"] = np.stack([r["K"] for r in recs])
     with atomic_write(path, "wb") as fh:
         np.savez_compressed(fh, **arrays)
 
@@ -255,6 +271,10 @@ def read_predictions(path: str | os.PathLike, categories: CategorySet | None = N
             b = data["pred_boxes"][po[i]:po[i + 1]]
             if not np.isnan(b).all() or len(b) == 0:
                 rec["pred_boxes"] = b
+        if "K" in data:
+            if data["K"].shape != (len(ids), 3, 3):
+                raise DataError(f"{path}: field K has shape {data['K'].shape}, expected ({len(ids)}, 3, 3)")
+            rec["K"] = data["K"][i]
         records.append(rec)
     return validate_records(records, cats, source=str(path))
 
