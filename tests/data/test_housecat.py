@@ -146,9 +146,9 @@ def test_housecat_a_noisy_reflection_is_refused_not_repaired(tmp_path):
     assert not (tmp_path / "idx").exists()
 
 
-def test_housecat_a_cuboid_reaching_behind_the_camera_is_an_error_naming_the_label(tmp_path):
-    # centre in front (t_z > 0 passes check_pose) but the near corners behind the image plane:
-    # their projection mirrors through the centre, so no box can be read from it
+def test_housecat_a_cuboid_reaching_behind_the_camera_gets_a_clipped_projected_box(tmp_path):
+    # centre in front (t_z > 0 passes check_pose) but the near corners behind the image plane: the
+    # projected box is that of the cuboid clipped at the near plane, which covers the image
     K = np.array([[910.0, 0, 545], [0, 910, 430], [0, 0, 1]])
     _scene(tmp_path, "scene01", K, n_frames=1)
     p = tmp_path / "scene01/labels/000000_label.pkl"
@@ -156,6 +156,6 @@ def test_housecat_a_cuboid_reaching_behind_the_camera_is_an_error_naming_the_lab
     lab["translations"][0] = [0.0, 0.0, 0.05]
     lab["gt_scales"][0] = [0.3, 0.3, 0.3]
     p.write_bytes(pickle.dumps(lab))
-    with pytest.raises(DataError, match=r"000000_label.pkl: instance 1: projected_box: smallest cuboid corner depth z = -0.1573 m"):
-        prepare_housecat("train", tmp_path, tmp_path / "idx", progress=False)
-    assert not (tmp_path / "idx").exists()
+    prepare_housecat("train", tmp_path, tmp_path / "idx", progress=False)
+    box = load_index(tmp_path / "idx")[0].box_projected[0]
+    assert np.isfinite(box).all() and box[0] < 0 and box[1] < 0 and box[2] > W and box[3] > H

@@ -146,19 +146,28 @@ def test_cuboid_projection_contains_centre():
     assert np.allclose(transform_points(corners, R, t).mean(0), t)
 
 
-def test_projected_box_refuses_a_cuboid_reaching_behind_the_camera():
-    # t_z = 0.1 m but the 0.5 m box reaches to z = -0.15: its projection would be a mirrored,
-    # meaningless box, so the error names the smallest corner depth
+def test_projected_box_of_a_cuboid_reaching_behind_the_camera_is_clipped_at_the_near_plane():
+    # t_z = 0.1 m and a 0.5 m cube: z from -0.15 to 0.35. Its corners behind the camera would
+    # project to mirrored pixels; clipped at z = NEAR_PLANE_M the box reaches f x / NEAR beyond
+    # the principal point on the sides that cross the plane, and stays exact on the others
+    from yopo.geometry.cuboids import NEAR_PLANE_M
+
+    fx, fy, cx, cy = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
     size = np.array([0.5, 0.5, 0.5])
-    with pytest.raises(ValueError, match=r"smallest cuboid corner depth z = -0\.15 m"):
-        projected_box(np.eye(3), np.array([0.0, 0.0, 0.1]), size, K)
-    with pytest.raises(ValueError, match=r"z = 0 m"):  # a corner on the camera plane (projects to infinity)
-        projected_box(np.eye(3), np.array([0.0, 0.0, 0.25]), size, K)
-    # batched: the first offending box is named
-    t = np.array([[0.0, 0.0, 1.0], [0.0, 0.0, 0.1], [0.0, 0.0, 1.0]])
-    with pytest.raises(ValueError, match=r"\(box \(1,\)\)"):
-        projected_box(np.stack([np.eye(3)] * 3), t, np.stack([size] * 3), K)
-    assert projected_box(np.eye(3), np.array([0.0, 0.0, 0.2501]), size, K).shape == (4,)  # all in front
+    box = projected_box(np.eye(3), np.array([0.0, 0.0, 0.1]), size, K)
+    assert np.allclose(box, [cx - fx * 0.25 / NEAR_PLANE_M, cy - fy * 0.25 / NEAR_PLANE_M,
+                             cx + fx * 0.25 / NEAR_PLANE_M, cy + fy * 0.25 / NEAR_PLANE_M])
+    # shifted right by 0.3 m: x from 0.05 to 0.55; the left side is the near face's far corner x/z
+    shifted = projected_box(np.eye(3), np.array([0.3, 0.0, 0.1]), size, K)
+    assert shifted[0] == pytest.approx(cx + fx * 0.05 / 0.35)
+    assert shifted[2] == pytest.approx(cx + fx * 0.55 / NEAR_PLANE_M)
+    # batched, with a cuboid in front (the plain corner box) beside it
+    t = np.array([[0.0, 0.0, 1.0], [0.3, 0.0, 0.1]])
+    both = projected_box(np.stack([np.eye(3)] * 2), t, np.stack([size] * 2), K)
+    assert np.allclose(both[0], projected_box(np.eye(3), t[0], size, K)) and np.allclose(both[1], shifted)
+    # nothing in front of the plane: no box
+    with pytest.raises(ValueError, match=r"lies behind the camera \(largest corner depth z = -0\.75 m\)"):
+        projected_box(np.eye(3), np.array([0.0, 0.0, -1.0]), size, K)
 
 
 def test_mask_to_box_exclusive_max():

@@ -170,7 +170,7 @@ def process_housecat_frame(frame: str, root: Path, prep: dict[str, Any], intrins
         check_pose(R, ts[k], sizes[k], where)
         try:
             box_projected = projected_box(R, ts[k], sizes[k], K) + 0.5
-        except ValueError as exc:  # a cuboid corner behind the camera: the label's pose is wrong
+        except ValueError as exc:  # the whole cuboid behind the camera: the label's pose is wrong
             raise DataError(f"{where}: {exc}") from exc
         if unseen is None:
             box = np.array(_mask_box(inst_mask), dtype=np.float64)

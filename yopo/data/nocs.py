@@ -526,7 +526,7 @@ def process_frame(frame: str, root: Path, source: NocsSource, prep: dict[str, An
         check_pose(np.asarray(R, float), np.asarray(t, float), size, where)
         try:
             box_projected = projected_box(R, t, size, K) + 0.5
-        except ValueError as exc:  # a cuboid corner behind the camera: the label's pose is wrong
+        except ValueError as exc:  # the whole cuboid behind the camera: the label's pose is wrong
             pose_file = pkl_path if source.pose_from == "pickle" else paths["coord.png"]
             raise DataError(f"{where} (pose from {pose_file}): {exc}") from exc
         instances.append({
