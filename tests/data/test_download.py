@@ -5,30 +5,21 @@ from __future__ import annotations
 import argparse
 import hashlib
 import http.server
-import io
-import os
 import json
+import os
 import threading
 import zipfile
 
 import pytest
 
+from archive_fixture import zip_bytes
 from yopo.commands import download as download_cmd
 from yopo.data.download import archive_entry, extract, fetch, sha256_file
 from yopo.io import DataError, UnsafeFileError
 
 
-
-def _zip_bytes(members: dict[str, bytes]) -> bytes:
-    buf = io.BytesIO()
-    with zipfile.ZipFile(buf, "w", compression=zipfile.ZIP_STORED) as zf:
-        for name, data in members.items():
-            zf.writestr(name, data)
-    return buf.getvalue()
-
-
 # a real zip (downloads of *.zip must carry the zip signature), ~3 MB of incompressible bytes
-PAYLOAD = _zip_bytes({"a/blob.bin": os.urandom(3 * (1 << 20) + 12345)})
+PAYLOAD = zip_bytes({"a/blob.bin": os.urandom(3 * (1 << 20) + 12345)})
 SHA = hashlib.sha256(PAYLOAD).hexdigest()
 
 
@@ -215,7 +206,7 @@ def test_extract_refuses_unsafe_and_truncated(tmp_path):
 
 # --------------------------------------------------------------------------- unverified downloads (sha256: null)
 
-OLD = _zip_bytes({"a/blob.bin": os.urandom(1 << 20)})  # an earlier version of the remote file
+OLD = zip_bytes({"a/blob.bin": os.urandom(1 << 20)})  # an earlier version of the remote file
 QUIET = dict(progress=False, log=lambda m: None, backoff=0)
 
 

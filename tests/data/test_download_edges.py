@@ -6,28 +6,17 @@ from __future__ import annotations
 
 import hashlib
 import http.server
-import io
 import threading
-import zipfile
 
 import pytest
 
+from archive_fixture import zip_bytes
 from yopo.data import download as dl
 from yopo.data.download import archive_entry, check_sha256, extract, fetch
 from yopo.io import DataError
 
 QUIET = dict(progress=False, log=lambda m: None, backoff=0)
-
-
-def _zip_bytes(members: dict[str, bytes]) -> bytes:
-    buf = io.BytesIO()
-    with zipfile.ZipFile(buf, "w", compression=zipfile.ZIP_STORED) as zf:
-        for name, data in members.items():
-            zf.writestr(name, data)
-    return buf.getvalue()
-
-
-PAYLOAD = _zip_bytes({"a/blob.bin": bytes(range(256)) * 64})
+PAYLOAD = zip_bytes({"a/blob.bin": bytes(range(256)) * 64})
 SHA = hashlib.sha256(PAYLOAD).hexdigest()
 
 
@@ -150,7 +139,7 @@ def test_a_checksum_mismatch_is_fetched_again_exactly_once(monkeypatch, tmp_path
 def test_strip_keeps_an_archive_with_several_top_level_entries_whole(tmp_path):
     """Only a single top-level folder is stripped; with two, both arrive under dest as they are."""
     arc = tmp_path / "two.zip"
-    arc.write_bytes(_zip_bytes({"a/x.txt": b"x", "b/y.txt": b"y"}))
+    arc.write_bytes(zip_bytes({"a/x.txt": b"x", "b/y.txt": b"y"}))
     info = extract(arc, tmp_path / "dest", strip=True)
     assert (tmp_path / "dest" / "a" / "x.txt").read_bytes() == b"x"
     assert (tmp_path / "dest" / "b" / "y.txt").read_bytes() == b"y"
