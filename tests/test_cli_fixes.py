@@ -291,3 +291,17 @@ def test_a_predictions_file_keeps_each_images_K_for_drawing(tmp_path):
     assert all("K" not in r for r in read_predictions(tmp_path / "q.npz"))
     with pytest.raises(DataError, match=r"image 'scene_1/0000'.*field K must be a finite 3x3 camera matrix"):
         write_predictions(tmp_path / "r.npz", [{**rec, "K": np.zeros((3, 3))}])
+
+
+def test_a_predictions_file_of_the_other_category_set_names_both_flags(tmp_path):
+    from yopo.categories import HOUSECAT
+    from yopo.evaluation.io import read_predictions, write_predictions
+    from yopo.io import DataError
+
+    rec = {"image_id": "a", "gt_class_ids": np.zeros(0, int), "gt_R": np.zeros((0, 3, 3)), "gt_t": np.zeros((0, 3)),
+           "gt_size": np.zeros((0, 3)), "pred_class_ids": np.zeros(0, int), "pred_scores": np.zeros(0),
+           "pred_R": np.zeros((0, 3, 3)), "pred_t": np.zeros((0, 3)), "pred_size": np.zeros((0, 3))}
+    write_predictions(tmp_path / "p.npz", [rec])
+    with pytest.raises(DataError, match=r"field categories is 'nocs' but 'housecat' .*evaluate --protocol or viz "
+                                        r"--categories"):
+        read_predictions(tmp_path / "p.npz", HOUSECAT)

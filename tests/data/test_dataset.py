@@ -189,3 +189,15 @@ def test_image_cache_gives_the_same_samples_and_stops_decoding(indices, monkeypa
             assert torch.equal(raw_plain[i][0], raw_cached[i][0])
     assert len(raw_cached.cache) == len(raw_cached)
     assert build_dataset(names, cached_p, train=False).cache is None  # held-out sets are not cached
+
+
+def test_a_missing_index_names_the_command_that_makes_it(tmp_path):
+    # a dataset name is a target of the data rules; a folder of one's own is made by `yopo prepare`
+    from yopo.data.dataset import resolve_index_dir
+    from yopo.io import DataError
+
+    params = {"paths": {"results": str(tmp_path / "results")}}
+    with pytest.raises(DataError, match=r"real275_train: .*\(run `snakemake -j2 .*results/index/real275_train`\)"):
+        resolve_index_dir("real275_train", params)
+    with pytest.raises(DataError, match=r"mine/idx: .*\(run `python -m yopo prepare \.\.\. --out mine/idx`\)"):
+        resolve_index_dir("mine/idx", params)

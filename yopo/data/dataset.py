@@ -277,8 +277,10 @@ def resolve_index_dir(name_or_dir: str, params: dict) -> Path:
     cand = Path(results) / "index" / name_or_dir
     if (cand / "meta.json").is_file():
         return cand
+    # a dataset name is a Snakemake target of the data rules; a folder of one's own is made by `yopo prepare`
+    how = f"`snakemake -j2 {cand}`" if len(p.parts) == 1 else f"`python -m yopo prepare ... --out {p}`"
     raise DataError(f"{name_or_dir}: neither an index folder nor a prepared dataset under {Path(results) / 'index'} "
-                    f"(run `snakemake -j2 {cand}`)")
+                    f"(run {how})")
 
 
 def build_dataset(names_or_index_dirs: str | Sequence[str], params: dict, train: bool, cache: bool = True) -> YopoDataset:

@@ -254,7 +254,7 @@ def read_predictions(path: str | os.PathLike, categories: CategorySet | None = N
         file_cats = str(z["categories"]) if "categories" in z.files else NOCS.name
         if categories is not None and file_cats != categories.name:
             raise DataError(f"{path}: field categories is {file_cats!r} but {categories.name!r} classes were asked for "
-                            "(wrong --protocol for this file?)")
+                            "(evaluate --protocol or viz --categories of the other category set?)")
         cats = categories or CATEGORY_SETS.get(file_cats, NOCS)
         data = {k: z[k] for k in z.files}
     ids, go, po = data["image_ids"], data["gt_offsets"], data["pred_offsets"]
