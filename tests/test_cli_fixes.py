@@ -145,10 +145,10 @@ def test_evaluate_checks_intrinsics_before_writing_metrics(synth, tmp_path, caps
 
 
 def test_viz_parses_intrinsics_as_predict_does(synth, tmp_path, capsys):
-    from yopo import viz
+    from yopo.predict import parse_intrinsics  # the one parser; the viz command's flag goes through it
 
     with pytest.raises(ConfigError, match="--intrinsics '0,591,320,240': not a pinhole K"):
-        viz.parse_intrinsics("0,591,320,240")
+        parse_intrinsics("0,591,320,240")
     base = ["viz", synth / "preds.npz", "--image-root", synth / "data", "--count", "1"]
     rc, _, err = _cli([*base, "--out", tmp_path / "v1", "--intrinsics", "0,591,320,240"], capsys)
     assert rc == 2 and not (tmp_path / "v1").exists()

@@ -232,7 +232,7 @@ def benchmark_model(
     """
     from .model import build_model
     from .postprocess import PostprocessOptions, postprocess
-    from .predict import resolve_device
+    from .io import resolve_device
 
     if batch_size < 1 or images < batch_size:
         raise ConfigError(f"bench: need images >= batch_size >= 1 (images={images}, batch_size={batch_size})")

@@ -387,15 +387,21 @@ def _pid_alive(pid: int) -> bool:
 # --------------------------------------------------------------------------- devices
 
 
-def parse_device(spec: str, option: str = "--device") -> Any:
-    """``torch.device(spec)``, with a string torch cannot read (``gpu``) as a :class:`ConfigError`
-    naming ``option`` (torch's RuntimeError would be a traceback). ``auto`` is the caller's to resolve."""
+def resolve_device(spec: str | None = "auto", option: str = "--device") -> Any:
+    """The ``torch.device`` of ``spec``; ``auto`` (or None): the first CUDA device when there is one,
+    else the CPU. A string torch cannot read (``gpu``), or CUDA on a machine without it, is a
+    :class:`ConfigError` naming ``option`` (torch's RuntimeError would be a traceback)."""
     import torch  # here: yopo.io is imported by commands that never need torch
 
+    if spec in (None, "auto"):
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
     try:
-        return torch.device(spec)
+        dev = torch.device(spec)
     except (RuntimeError, TypeError):
         raise ConfigError(f"{option} {spec}: not a torch device; use auto, cpu, cuda or cuda:N") from None
+    if dev.type == "cuda" and not torch.cuda.is_available():
+        raise ConfigError(f"{option} {spec}: CUDA is not available on this machine (use cpu or auto)")
+    return dev
 
 
 # --------------------------------------------------------------------------- input paths

@@ -29,7 +29,7 @@ import numpy as np
 import torch
 
 from .categories import CAMERA_INTRINSICS, CATEGORY_SETS, HOUSECAT, NOCS, REAL_INTRINSICS, CategorySet, intrinsics_matrix
-from .io import ConfigError, DataError, expand_paths, parse_device, safe_torch_load, write_json_atomic
+from .io import ConfigError, DataError, expand_paths, resolve_device, safe_torch_load, write_json_atomic
 from .postprocess import PostprocessOptions
 
 __all__ = [
@@ -103,17 +103,6 @@ def read_rgb(path: str | Path) -> np.ndarray:
     if img is None:
         raise DataError(f"{path}: missing, unreadable or not an image")
     return cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
-
-
-def resolve_device(device: str = "auto") -> torch.device:
-    """``auto``: the first CUDA device when there is one, else the CPU; a string torch cannot read
-    or CUDA on a machine without it is a :class:`ConfigError` naming ``--device``."""
-    if device == "auto":
-        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    dev = parse_device(device)
-    if dev.type == "cuda" and not torch.cuda.is_available():
-        raise ConfigError(f"--device {device}: CUDA is not available on this machine (use cpu or auto)")
-    return dev
 
 
 # --------------------------------------------------------------------------- the predictor

@@ -12,24 +12,13 @@ from typing import Any, Mapping, Sequence
 
 import numpy as np
 
-from .categories import NOCS, CategorySet, intrinsics_matrix
+from .categories import NOCS, CategorySet
 from .geometry.cuboids import CUBOID_EDGES, cuboid_corners, transform_points
 from .io import DataError, write_bytes_atomic
 
 PRED_COLOR = (0, 0, 255)  # BGR red: predictions (the paper's figures draw predictions in red)
 GT_COLOR = (0, 200, 0)  # BGR green: ground truth
 AXIS_COLORS = ((0, 0, 255), (0, 255, 0), (255, 0, 0))  # x, y, z in BGR
-
-
-def parse_intrinsics(text: str | Sequence[float] | np.ndarray) -> np.ndarray:
-    """K from a 3x3 / 4-vector, or from the ``--intrinsics`` text of :func:`yopo.predict.parse_intrinsics`
-    (``real``, ``camera``, ``fx,fy,cx,cy`` or a K file): one parser, one check that K is a pinhole matrix."""
-    if isinstance(text, str):
-        from .predict import parse_intrinsics as parse  # torch: imported only when a K is parsed from text
-
-        return parse(text)
-    a = np.asarray(text, dtype=np.float64)
-    return a if a.shape == (3, 3) else intrinsics_matrix(*a.reshape(4))
 
 
 def index_intrinsics(records: Sequence[Mapping[str, Any]], index_dir: str | Path) -> list[dict[str, Any]]:

@@ -182,7 +182,8 @@ def test_evaluate_draws_examples_next_to_metrics(tmp_path):
 def test_a_cuboid_that_cannot_be_drawn_is_skipped(t):
     # an unbounded prediction far off the image (t = 1e9 m) made cv2.line raise; NaN or behind the camera too
     pytest.importorskip("cv2")
-    from yopo.viz import draw_cuboid, parse_intrinsics
+    from yopo.predict import parse_intrinsics
+    from yopo.viz import draw_cuboid
 
     img = np.zeros((480, 640, 3), np.uint8)
     draw_cuboid(img, np.eye(3), np.array(t), np.array([0.1, 0.1, 0.1]), parse_intrinsics("real"), (0, 0, 255))

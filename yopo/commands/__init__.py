@@ -44,8 +44,7 @@ def check_score(value: float | None, option: str = "--score-threshold") -> None:
 
 def check_count(value: int | None, option: str) -> None:
     """Refuse a negative count (a negative slice bound would drop items from the end)."""
-    if value is not None and value < 0:
-        raise ConfigError(f"{option} {value}: must be 0 or more")
+    check_min(value, option, 0)
 
 
 def check_min(value: float | None, option: str, minimum: float, *, strict: bool = False) -> None:

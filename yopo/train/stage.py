@@ -17,7 +17,7 @@ from typing import Any, Mapping, Sequence
 import torch
 from torch import nn
 
-from ..io import ConfigError, copy_file_atomic, parse_device, safe_torch_load
+from ..io import ConfigError, copy_file_atomic, resolve_device, safe_torch_load
 from . import checkpoint as ckpt_mod
 from .checkpoint import CheckpointError
 from .distributed import DistInfo, barrier
@@ -30,13 +30,9 @@ __all__ = ["pick_device", "load_init_weights", "init_fit", "run_training"]
 
 
 def pick_device(requested: str | None, dist_info: DistInfo) -> torch.device:
-    """``cuda:LOCAL_RANK`` when CUDA is available (or requested), else CPU."""
-    if requested in (None, "auto"):
-        requested = "cuda" if torch.cuda.is_available() else "cpu"
-    dev = parse_device(requested)  # "gpu": a ConfigError naming --device, not torch's traceback
+    """``cuda:LOCAL_RANK`` when CUDA is available (or requested), else CPU (:func:`yopo.io.resolve_device`)."""
+    dev = resolve_device(requested)
     if dev.type == "cuda":
-        if not torch.cuda.is_available():
-            raise ConfigError(f"--device {requested}: CUDA is not available on this machine")
         return torch.device("cuda", dist_info.local_rank if dev.index is None else dev.index)
     return dev
 
