@@ -1069,8 +1069,9 @@ def _tar_members(archive: Path, tf: tarfile.TarFile) -> list[_Member]:
     return out
 
 
-def _inside(dest: Path, p: Path) -> bool:
-    return p == dest or dest in p.parents
+def path_inside(root: Path, p: Path) -> bool:
+    """Whether the (resolved) path ``p`` is ``root`` or below it."""
+    return p == root or root in p.parents
 
 
 def _check_plan(archive: Path, dest: Path, members: list[_Member]) -> None:
@@ -1106,7 +1107,7 @@ def _check_plan(archive: Path, dest: Path, members: list[_Member]) -> None:
         landing = on_disk(m.parts)
         if m.kind == "dir" or landing.is_symlink():  # an existing link in its place: refuse if it leads out
             landing = landing.resolve()
-        if not _inside(dest, landing):
+        if not path_inside(dest, landing):
             raise UnsafeFileError(f"{archive}: member {m.name!r} resolves outside {dest} (through an existing link)")
         if m.kind == "symlink":
             if not m.linkname or m.linkname.startswith(("/", "\\")) or re.match(r"^[A-Za-z]:", m.linkname):
@@ -1125,7 +1126,7 @@ def _check_plan(archive: Path, dest: Path, members: list[_Member]) -> None:
                 else:
                     stack.append(comp)
             m.link_parts = tuple(stack)
-            if not _inside(dest, dest.joinpath(*m.parts[:-1], m.linkname).resolve()):
+            if not path_inside(dest, dest.joinpath(*m.parts[:-1], m.linkname).resolve()):
                 raise UnsafeFileError(f"{archive}: link {m.name!r} -> {m.linkname!r} points outside {dest}")
         elif m.kind == "hardlink":
             if not m.linkname or m.linkname.startswith(("/", "\\")) or re.match(r"^[A-Za-z]:", m.linkname):

@@ -57,8 +57,8 @@ import zipfile
 from pathlib import Path, PurePosixPath
 from typing import IO, Any, Callable
 
-from ..io import (DataError, UnsafeFileError, YopoError, clean_stale_temps, file_digest, make_temp_dir, read_json,
-                  safe_extract, write_json_atomic)
+from ..io import (DataError, UnsafeFileError, YopoError, clean_stale_temps, file_digest, make_temp_dir, path_inside,
+                  read_json, safe_extract, write_json_atomic)
 
 CHUNK = 1 << 20
 ARCHIVE_SUFFIXES = (".zip", ".tar", ".tar.gz", ".tgz")
@@ -411,11 +411,6 @@ def _check_subdir(archive: Path, dest: Path, subdir: str) -> None:
         raise DataError(f"{archive}: subdir {subdir!r} must be a relative folder inside {dest} (not absolute, no '..')")
 
 
-def _inside(root: Path, p: Path) -> bool:
-    """Whether the resolved path ``p`` is ``root`` or below it."""
-    return p == root or root in p.parents
-
-
 def _remove_stale(dest: Path, names: list[str]) -> int:
     """Remove the files and links ``names`` (relative to ``dest``) and the folders left empty; returns the count.
 
@@ -431,7 +426,7 @@ def _remove_stale(dest: Path, names: list[str]) -> int:
             continue
         p = dest.joinpath(*parts)
         if p.parent not in parents:
-            parents[p.parent] = _inside(root, p.parent.resolve())
+            parents[p.parent] = path_inside(root, p.parent.resolve())
         if parents[p.parent] and (p.is_symlink() or p.is_file()):
             p.unlink()
             removed += 1
@@ -477,7 +472,7 @@ def extract(archive: str | os.PathLike, dest: str | os.PathLike, subdir: str = "
             src_resolved = src.resolve()
             names = []
             for f in files:
-                if stripped and f.is_symlink() and not _inside(src_resolved, f.resolve()):
+                if stripped and f.is_symlink() and not path_inside(src_resolved, f.resolve()):
                     # safe_extract checked the link against the staging folder; once the top folder
                     # is stripped it would point one level higher, possibly outside dest
                     raise UnsafeFileError(f"{archive}: link {f.relative_to(tmp.resolve()).as_posix()!r} -> "
