@@ -30,8 +30,15 @@ __all__ = ["pick_device", "load_init_weights", "init_fit", "run_training"]
 
 
 def pick_device(requested: str | None, dist_info: DistInfo) -> torch.device:
-    """``cuda:LOCAL_RANK`` when CUDA is available (or requested), else CPU (:func:`yopo.io.resolve_device`)."""
+    """``cuda:LOCAL_RANK`` when CUDA is available (or requested), else CPU (:func:`yopo.io.resolve_device`).
+
+    An explicit ``cuda:N`` is a single process's choice: in a job of several processes every rank
+    would take GPU N (NCCL then fails or hangs), so it is a :class:`ConfigError` there."""
     dev = resolve_device(requested)
+    if dev.type == "cuda" and dev.index is not None and dist_info.enabled:
+        raise ConfigError(f"--device {requested}: a job of {dist_info.world_size} processes would put every "
+                          f"rank on GPU {dev.index}; use --device cuda (rank r takes cuda:LOCAL_RANK) and "
+                          "CUDA_VISIBLE_DEVICES to choose the GPUs")
     if dev.type == "cuda":
         return torch.device("cuda", dist_info.local_rank if dev.index is None else dev.index)
     return dev
