@@ -54,6 +54,7 @@ def scale_intrinsics(K: np.ndarray, sx: float, sy: float) -> np.ndarray:
     """K after resizing the image by (sx, sy): pixel centres map as u' = sx (u + 0.5) - 0.5."""
     K2 = np.array(K, dtype=np.float64, copy=True)
     K2[0, 0] *= sx
+    K2[0, 1] *= sx  # the skew term of u scales with u
     K2[1, 1] *= sy
     K2[0, 2] = sx * (K[0, 2] + 0.5) - 0.5
     K2[1, 2] = sy * (K[1, 2] + 0.5) - 0.5
@@ -75,6 +76,7 @@ def flip_intrinsics(K: np.ndarray, width: int) -> np.ndarray:
     :data:`MIRROR_X` applied to R and t (see ``yopo.data.transforms``).
     """
     K2 = np.array(K, dtype=np.float64, copy=True)
+    K2[0, 1] = -K[0, 1]  # u' = W - 1 - u flips the skew term's sign too (x' = -x, y unchanged)
     K2[0, 2] = width - 1 - K[0, 2]
     return K2
 
