@@ -176,6 +176,9 @@ class Predictor:
         if cat_name not in CATEGORY_SETS:
             raise ConfigError(f"--categories {cat_name!r}: valid category sets: {', '.join(sorted(CATEGORY_SETS))}")
         cats = CATEGORY_SETS[cat_name]
+        if n is not None and n != cats.num_classes:  # yopo train builds the head with the set's class count
+            raise ConfigError(f"{checkpoint}: the weights predict {n} classes but category set {cat_name!r} has "
+                              f"{cats.num_classes} ({', '.join(cats.classes)}); check --categories")
         model = build_model(params, num_classes=n if n is not None else cats.num_classes)
         own = model.state_dict()
         missing = sorted(set(own) - set(state))
