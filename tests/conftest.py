@@ -23,3 +23,29 @@ def load_benchmark() -> Callable[[str], ModuleType]:
         return module
 
     return load
+
+
+class FakeClock:
+    """A ``perf_counter`` that only the test moves forward (:func:`bench_clock`)."""
+
+    def __init__(self) -> None:
+        self.now = 0.0
+
+    def perf_counter(self) -> float:
+        return self.now
+
+    def advance(self, seconds: float) -> None:
+        self.now += seconds
+
+
+@pytest.fixture
+def bench_clock(monkeypatch) -> FakeClock:
+    """:mod:`yopo.bench` timed on a :class:`FakeClock`: the breakdown's figures come out exact, with no
+    sleeping and no timed bounds (a loaded machine made the sleep-based bounds fail)."""
+    from types import SimpleNamespace
+
+    import yopo.bench
+
+    clock = FakeClock()
+    monkeypatch.setattr(yopo.bench, "time", SimpleNamespace(perf_counter=clock.perf_counter))
+    return clock

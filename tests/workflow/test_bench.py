@@ -1,10 +1,11 @@
-"""Inference-time breakdown: the hooks time what they claim, on a toy network and on tiny YOPO."""
+"""Inference-time breakdown: the hooks time what they claim, on a toy network (on a fake clock) and on
+tiny YOPO."""
 
 from __future__ import annotations
 
 import json
-import time
 
+import pytest
 import torch
 from torch import nn
 
@@ -13,73 +14,71 @@ from yopo.cli import main
 from yopo.config import load_params
 
 
-class Sleep(nn.Module):
-    def __init__(self, seconds: float) -> None:
+class Tick(nn.Module):
+    """Moves the fake clock (tests/conftest.py::bench_clock) forward by ``seconds`` per call."""
+
+    def __init__(self, clock, seconds: float) -> None:
         super().__init__()
-        self.seconds = seconds
+        self.clock, self.seconds = clock, seconds
 
     def forward(self, x):
-        time.sleep(self.seconds)
+        self.clock.advance(self.seconds)
         return x
 
 
 class Toy(nn.Module):
     """backbone 30 ms (in a ModuleList, as DINO keeps it), transformer 50 ms, pose head 2 x 10 ms, 5 ms other."""
 
-    def __init__(self) -> None:
+    def __init__(self, clock) -> None:
         super().__init__()
-        self.backbone = nn.ModuleList([Sleep(0.03)])
-        self.transformer = Sleep(0.05)
-        self.pose_head = Sleep(0.01)
-        self.interm_pose_head = Sleep(0.0)
+        self.clock = clock
+        self.backbone = nn.ModuleList([Tick(clock, 0.03)])
+        self.transformer = Tick(clock, 0.05)
+        self.pose_head = Tick(clock, 0.01)
+        self.interm_pose_head = Tick(clock, 0.0)
 
     def forward(self, x):
         x = self.backbone[0](x)
-        time.sleep(0.005)
+        self.clock.advance(0.005)
         x = self.transformer(x)
         x = self.pose_head(self.pose_head(x))
         return self.interm_pose_head(x)
 
 
-def test_breakdown_of_a_network_with_known_part_times():
-    model, x = Toy(), torch.zeros(1)
+def test_breakdown_of_a_network_with_known_part_times(bench_clock):
+    model, x = Toy(bench_clock), torch.zeros(1)
     res = time_breakdown(model, lambda: model(x), lambda out: None, iterations=3, warmup=1,
                          device=torch.device("cpu"), batch_size=1)
     for part, ms in (("backbone", 30), ("transformer", 50), ("pose_head", 20), ("other", 5)):
-        assert ms * 0.95 <= res[part] <= ms + 40, (part, res[part])
-    assert 105 * 0.95 <= res["total"] and res["calls_per_forward"]["pose_head"] == 3  # 2 + 1 interm
+        assert res[part] == pytest.approx(ms), part
+    assert res["total"] == pytest.approx(105) and res["calls_per_forward"]["pose_head"] == 3  # 2 + 1 interm
     assert abs(res["fps"] - 1000 / res["total"]) < 1e-9
 
 
-def test_batch_size_divides_the_times_per_image():
-    model, x = Toy(), torch.zeros(1)
+def test_batch_size_divides_the_times_per_image(bench_clock):
+    model, x = Toy(bench_clock), torch.zeros(1)
     res = time_breakdown(model, lambda: model(x), lambda out: None, iterations=2, warmup=0,
                          device=torch.device("cpu"), batch_size=4)
-    assert 30 / 4 * 0.95 <= res["backbone"] <= 30 / 4 + 10
+    assert res["backbone"] == pytest.approx(30 / 4)
 
 
-def test_postprocess_is_the_median_of_the_per_iteration_post_processing_times():
-    # forwards of 10, 20, 30 ms; post-processing 15 ms once, then ~0: its median is ~0, while the
+def test_postprocess_is_the_median_of_the_per_iteration_post_processing_times(bench_clock):
+    # forwards of 10, 20, 30 ms; post-processing 15 ms once, then 0: its median is 0, while the
     # difference of the medians (total 25 - forward 20) would say 5 ms
     fw = iter([0.0, 0.010, 0.020, 0.030])
     pp = iter([0.0, 0.015, 0.0, 0.0])
-
-    def forward():
-        time.sleep(next(fw, 0.0))
-
-    def post(_):
-        time.sleep(next(pp, 0.0))
-
-    res = time_breakdown(nn.Module(), forward, post, iterations=3, warmup=1, device=torch.device("cpu"))
-    assert res["postprocess"] < 2.5, res
-    assert res["forward"] >= 19.0
+    res = time_breakdown(nn.Module(), lambda: bench_clock.advance(next(fw, 0.0)),
+                         lambda _: bench_clock.advance(next(pp, 0.0)), iterations=3, warmup=1,
+                         device=torch.device("cpu"))
+    assert res["postprocess"] == pytest.approx(0.0, abs=1e-9), res
+    assert res["forward"] == pytest.approx(20.0)
 
 
-def test_part_timer_times_dotted_module_paths_of_any_parts():
+def test_part_timer_times_dotted_module_paths_of_any_parts(bench_clock):
     class Inner(nn.Module):
         def __init__(self) -> None:
             super().__init__()
-            self.encoder, self.decoder = Sleep(0.02), Sleep(0.01)
+            self.encoder, self.decoder = Tick(bench_clock, 0.02), Tick(bench_clock, 0.01)
 
         def forward(self, x):
             return self.decoder(self.encoder(x))
@@ -87,7 +86,7 @@ def test_part_timer_times_dotted_module_paths_of_any_parts():
     class Net(nn.Module):
         def __init__(self) -> None:
             super().__init__()
-            self.backbone, self.transformer = nn.ModuleList([Sleep(0.0)]), Inner()
+            self.backbone, self.transformer = nn.ModuleList([Tick(bench_clock, 0.0)]), Inner()
 
         def forward(self, x):
             return self.transformer(self.backbone[0](x))
@@ -97,7 +96,7 @@ def test_part_timer_times_dotted_module_paths_of_any_parts():
              "absent": ("transformer.nothing",)}
     with part_timer(net, torch.device("cpu"), parts) as timer:
         net(torch.zeros(1))
-        assert timer.totals["encoder"] >= 0.019 and 0.009 <= timer.totals["decoder"] < timer.totals["encoder"]
+        assert timer.totals["encoder"] == pytest.approx(0.02) and timer.totals["decoder"] == pytest.approx(0.01)
         assert timer.calls == {"backbone": 1, "encoder": 1, "decoder": 1, "absent": 0}
         assert timer.missing == ["absent"]
     net(torch.zeros(1))  # hooks removed on exit
