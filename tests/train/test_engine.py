@@ -103,16 +103,30 @@ def test_accumulation_equals_the_big_batch_with_box_normalised_losses(tmp_path):
     assert not torch.allclose(mean, big, rtol=0, atol=1e-4)
 
 
-def test_images_per_second_and_eta_leave_out_the_evaluation(tmp_path):
-    # a 1-second evaluation after every second step: counted, it would put the next log line
-    # below 4 images/s; the toy steps take milliseconds
-    tr = make_trainer(tmp_path, toy_settings(epochs=1, eval_every_steps=2, eval_every_epochs=0),
-                      eval_fn=lambda m, s, e: time.sleep(1.0) or {"iou25": 1.0}, stream=io.StringIO())
+def test_images_per_second_and_eta_leave_out_the_evaluation(tmp_path, monkeypatch):
+    # the training's clock jumps 1,000 s in each evaluation (after every second step), with no real
+    # sleeping: counted, the evaluations would put the next log lines near 0.01 images/s, while the
+    # toy steps take milliseconds (the bound holds on a loaded machine too)
+    from types import SimpleNamespace
+
+    from yopo.train import engine, logging as train_logging
+
+    offset = [0.0]
+    shifted = SimpleNamespace(perf_counter=lambda: time.perf_counter() + offset[0], process_time=time.process_time)
+    monkeypatch.setattr(engine, "time", shifted)
+    monkeypatch.setattr(train_logging, "time", shifted)
+
+    def evaluate(model, step, epoch):
+        offset[0] += 1000.0
+        return {"iou25": 1.0}
+
+    tr = make_trainer(tmp_path, toy_settings(epochs=1, eval_every_steps=2, eval_every_epochs=0), eval_fn=evaluate,
+                      stream=io.StringIO())
     tr.fit()
     lines = (tmp_path / "metrics" / "train.tsv").read_text().splitlines()
     col = lines[0].split("\t").index("images_per_s")
     speeds = [float(r.split("\t")[col]) for r in lines[1:]]
-    assert len(speeds) == 6 and min(speeds) > 16.0, speeds
+    assert offset[0] >= 2000.0 and len(speeds) == 6 and min(speeds) > 1.0, speeds
 
 
 def test_an_undefined_metric_is_null_in_the_summary_and_training_goes_on(tmp_path):
