@@ -204,3 +204,44 @@ def test_an_input_the_network_cannot_take_names_the_input_size(fake_net, r50_par
 def test_paper_figures_by_backbone():
     assert B.PAPER_MS["r50"] == {"backbone": 7.4, "transformer": 33.1, "pose_head": 9.1, "total": 49.7}
     assert B.PAPER_MS["swinl"]["total"] == 124.5 and math.isclose(B.PAPER_MS["swinl"]["backbone"], 49.1)
+
+
+def test_postprocess_is_the_median_of_the_per_iteration_post_processing_times(clock):
+    # forwards of 10, 20, 30 ms; post-processing 15 ms once, then 0: its median is 0, while the
+    # difference of the medians (total 25 - forward 20) would say 5 ms
+    fw = iter([0.0, 0.010, 0.020, 0.030])
+    pp = iter([0.0, 0.015, 0.0, 0.0])
+    res = B.time_breakdown(nn.Module(), lambda: clock.advance(next(fw, 0.0)),
+                         lambda _: clock.advance(next(pp, 0.0)), iterations=3, warmup=1,
+                         device=torch.device("cpu"))
+    assert res["postprocess"] == pytest.approx(0.0, abs=1e-9), res
+    assert res["forward"] == pytest.approx(20.0)
+
+
+def test_part_timer_times_dotted_module_paths_of_any_parts(clock):
+    class Inner(nn.Module):
+        def __init__(self) -> None:
+            super().__init__()
+            self.encoder, self.decoder = Tick(clock, 0.02), Tick(clock, 0.01)
+
+        def forward(self, x):
+            return self.decoder(self.encoder(x))
+
+    class Net(nn.Module):
+        def __init__(self) -> None:
+            super().__init__()
+            self.backbone, self.transformer = nn.ModuleList([Tick(clock, 0.0)]), Inner()
+
+        def forward(self, x):
+            return self.transformer(self.backbone[0](x))
+
+    net = Net()
+    parts = {"backbone": ("backbone",), "encoder": ("transformer.encoder",), "decoder": ("transformer.decoder",),
+             "absent": ("transformer.nothing",)}
+    with B.part_timer(net, torch.device("cpu"), parts) as timer:
+        net(torch.zeros(1))
+        assert timer.totals["encoder"] == pytest.approx(0.02) and timer.totals["decoder"] == pytest.approx(0.01)
+        assert timer.calls == {"backbone": 1, "encoder": 1, "decoder": 1, "absent": 0}
+        assert timer.missing == ["absent"]
+    net(torch.zeros(1))  # hooks removed on exit
+    assert timer.calls["encoder"] == 1

@@ -9,23 +9,10 @@ import sys
 import numpy as np
 import pytest
 
-from yopo.cli import main
+from cli_helpers import one_error, run_cli
 from yopo.io import ConfigError
 
 cv2 = pytest.importorskip("cv2")
-
-
-def _cli(argv, capsys) -> tuple[int, str, str]:
-    rc = main([str(a) for a in argv])
-    cap = capsys.readouterr()
-    return rc, cap.out, cap.err
-
-
-def _one_error(err: str, *names: str) -> None:
-    lines = [ln for ln in err.splitlines() if ln.startswith("error: ")]
-    assert len(lines) == 1, err
-    for n in names:
-        assert n in lines[0], lines[0]
 
 
 @pytest.fixture(scope="module")
@@ -90,7 +77,7 @@ def test_viz_and_evaluate_take_each_images_K_from_the_index(synth, tmp_path, cap
     else:
         argv = ["evaluate", synth / "preds.npz", "--out", tmp_path / "m.json", "--viz-count", "1"]
         out_dir = tmp_path / "m_viz"
-    rc, _, err = _cli([*argv, "--image-root", synth / "data", "--index", synth / "index"], capsys)
+    rc, _, err = run_cli([*argv, "--image-root", synth / "data", "--index", synth / "index"], capsys)
     assert rc == 0, err
     r = load_index(synth / "index")[0]
     img = cv2.imread(str(out_dir / (r.image_id.replace("/", "_") + "_cuboids.png")))
@@ -106,10 +93,10 @@ def test_an_image_missing_from_the_index_is_named(synth, tmp_path, capsys):
     recs = read_predictions(synth / "preds.npz")
     recs[0]["image_id"] = "Real/test/scene_9/0000"
     write_predictions(tmp_path / "p.npz", recs)
-    rc, _, err = _cli(["viz", tmp_path / "p.npz", "--image-root", synth / "data", "--out", tmp_path / "v",
+    rc, _, err = run_cli(["viz", tmp_path / "p.npz", "--image-root", synth / "data", "--out", tmp_path / "v",
                        "--index", synth / "index"], capsys)
     assert rc == 2
-    _one_error(err, str(synth / "index"), "scene_9/0000")
+    one_error(err, str(synth / "index"), "scene_9/0000")
 
 
 # --------------------------------------------------------------------------- 2. prepare --out
@@ -122,13 +109,13 @@ def test_prepare_refuses_an_out_that_is_not_an_index_and_replaces_an_index(synth
     (tmp_path / "file.txt").write_text("keep")
     base = ["prepare", "--dataset", "synthetic_real", "--split", "test", "--root", synth / "data", "--no-progress"]
     for out in (user, tmp_path / "file.txt"):
-        rc, _, err = _cli([*base, "--out", out], capsys)
+        rc, _, err = run_cli([*base, "--out", out], capsys)
         assert rc == 2
-        _one_error(err, str(out), "not an annotation index")
+        one_error(err, str(out), "not an annotation index")
     assert (user / "important.txt").read_text() == "keep" and (tmp_path / "file.txt").read_text() == "keep"
     idx = tmp_path / "idx"
     for _ in range(2):  # written, then replaced as a whole
-        rc, _, err = _cli([*base, "--out", idx], capsys)
+        rc, _, err = run_cli([*base, "--out", idx], capsys)
         assert rc == 0 and (idx / "meta.json").is_file(), err
     assert sorted(p.name for p in tmp_path.iterdir()) == ["file.txt", "idx", "mine"]  # no temporaries left
 
@@ -138,10 +125,10 @@ def test_prepare_refuses_an_out_that_is_not_an_index_and_replaces_an_index(synth
 
 def test_evaluate_checks_intrinsics_before_writing_metrics(synth, tmp_path, capsys):
     out = tmp_path / "m.json"
-    rc, _, err = _cli(["evaluate", synth / "preds.npz", "--out", out, "--image-root", synth / "data",
+    rc, _, err = run_cli(["evaluate", synth / "preds.npz", "--out", out, "--image-root", synth / "data",
                        "--intrinsics", "bogus"], capsys)
     assert rc == 2 and not out.exists()
-    _one_error(err, "--intrinsics", "bogus")
+    one_error(err, "--intrinsics", "bogus")
 
 
 def test_viz_parses_intrinsics_as_predict_does(synth, tmp_path, capsys):
@@ -150,11 +137,11 @@ def test_viz_parses_intrinsics_as_predict_does(synth, tmp_path, capsys):
     with pytest.raises(ConfigError, match="--intrinsics '0,591,320,240': not a pinhole K"):
         parse_intrinsics("0,591,320,240")
     base = ["viz", synth / "preds.npz", "--image-root", synth / "data", "--count", "1"]
-    rc, _, err = _cli([*base, "--out", tmp_path / "v1", "--intrinsics", "0,591,320,240"], capsys)
+    rc, _, err = run_cli([*base, "--out", tmp_path / "v1", "--intrinsics", "0,591,320,240"], capsys)
     assert rc == 2 and not (tmp_path / "v1").exists()
-    _one_error(err, "--intrinsics", "not a pinhole K")
+    one_error(err, "--intrinsics", "not a pinhole K")
     (tmp_path / "K.json").write_text(json.dumps({"fx": 147.75, "fy": 147.7, "cx": 80.0, "cy": 60.0}))
-    rc, _, err = _cli([*base, "--out", tmp_path / "v2", "--intrinsics", tmp_path / "K.json"], capsys)
+    rc, _, err = run_cli([*base, "--out", tmp_path / "v2", "--intrinsics", tmp_path / "K.json"], capsys)
     assert rc == 0 and len(list((tmp_path / "v2").glob("*.png"))) == 1, err
 
 
@@ -175,9 +162,9 @@ def test_an_unwritable_output_path_is_one_line_naming_it(synth, tmp_path, capsys
             "predict": ["predict", "--index", synth / "index", "--checkpoint", tmp_path / "no.pt"],
             "tables": ["tables", "--metrics-dir", tmp_path / "adir"],
             "viz": ["viz", synth / "preds.npz", "--image-root", synth / "data"]}[command]
-    rc, _, err = _cli([*argv, "--out", out], capsys)
+    rc, _, err = run_cli([*argv, "--out", out], capsys)
     assert rc == 2
-    _one_error(err, f"--out {out}")
+    one_error(err, f"--out {out}")
     assert (tmp_path / "afile").read_text() == "x" and not any((tmp_path / "adir").iterdir())
 
 
@@ -221,16 +208,16 @@ def test_a_bad_device_string_is_a_config_error_naming_the_flag():
 ])
 def test_bad_flag_values_are_one_line_errors(tmp_path, capsys, argv, names):
     (tmp_path / "src.bin").write_bytes(b"x")
-    rc, _, err = _cli([a.format(tmp=tmp_path) for a in argv], capsys)
+    rc, _, err = run_cli([a.format(tmp=tmp_path) for a in argv], capsys)
     assert rc == 2, err
-    _one_error(err, *names)
+    one_error(err, *names)
     assert sorted(p.name for p in tmp_path.iterdir()) == ["src.bin"]  # nothing written
 
 
 def test_viz_finding_no_image_is_an_error(synth, tmp_path, capsys):
-    rc, out, err = _cli(["viz", synth / "preds.npz", "--image-root", tmp_path, "--out", tmp_path / "v"], capsys)
+    rc, out, err = run_cli(["viz", synth / "preds.npz", "--image-root", tmp_path, "--out", tmp_path / "v"], capsys)
     assert rc == 2 and out == ""
-    _one_error(err, f"--image-root {tmp_path}")
+    one_error(err, f"--image-root {tmp_path}")
 
 
 # --------------------------------------------------------------------------- 12. predict's PNGs
@@ -254,7 +241,7 @@ def test_predict_index_pngs_are_viz_write_examples(synth, tmp_path, capsys):
     params = {k: v for k, v in params.items() if not k.startswith("_")}
     torch.save({"format": "yopo-model", "version": 1, "model": model.state_dict(),
                 "extra": {"params_json": json.dumps(params), "category_set": "nocs"}}, ckpt)
-    rc, _, err = _cli(["predict", "--index", synth / "index", "--checkpoint", ckpt, "--out", tmp_path / "p.npz",
+    rc, _, err = run_cli(["predict", "--index", synth / "index", "--checkpoint", ckpt, "--out", tmp_path / "p.npz",
                        "--viz", tmp_path / "viz", "--viz-max", "1", "--top-n", "5", "--device", "cpu"], capsys)
     assert rc == 0, err
     index = load_index(synth / "index")

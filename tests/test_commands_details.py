@@ -16,23 +16,11 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 
+from cli_helpers import one_error, run_cli
 from yopo.cli import main
 from yopo.io import ConfigError
 
 cv2 = pytest.importorskip("cv2")
-
-
-def _cli(argv, capsys) -> tuple[int, str, str]:
-    rc = main([str(a) for a in argv])
-    cap = capsys.readouterr()
-    return rc, cap.out, cap.err
-
-
-def _one_error(err: str, *names: str) -> None:
-    lines = [ln for ln in err.splitlines() if ln.startswith("error: ")]
-    assert len(lines) == 1, err
-    for n in names:
-        assert n in lines[0], lines[0]
 
 
 def _record(image_id: str, n: int = 1) -> dict:
@@ -62,7 +50,7 @@ def two_images(tmp_path) -> tuple[Path, Path]:
 
 
 def test_no_command_prints_help_and_exits_1(capsys):
-    rc, out, _ = _cli([], capsys)
+    rc, out, _ = run_cli([], capsys)
     assert rc == 1 and "COMMAND" in out
 
 
@@ -73,7 +61,7 @@ def test_an_interrupted_command_exits_130(monkeypatch, capsys):
         raise KeyboardInterrupt
 
     monkeypatch.setattr(validate, "run", interrupted)
-    rc, _, err = _cli(["validate"], capsys)
+    rc, _, err = run_cli(["validate"], capsys)
     assert rc == 130 and err.strip() == "interrupted"
 
 
@@ -118,10 +106,10 @@ def test_check_min_refuses_non_finite_values(value):
 
 def test_download_refuses_a_nan_timeout(tmp_path, capsys):
     (tmp_path / "src.bin").write_bytes(b"x")
-    rc, _, err = _cli(["download", "--url", (tmp_path / "src.bin").as_uri(), "--out", tmp_path / "d.bin",
+    rc, _, err = run_cli(["download", "--url", (tmp_path / "src.bin").as_uri(), "--out", tmp_path / "d.bin",
                        "--timeout", "nan", "--no-progress"], capsys)
     assert rc == 2 and not (tmp_path / "d.bin").exists()
-    _one_error(err, "--timeout nan")
+    one_error(err, "--timeout nan")
 
 
 def test_check_output_accepts_what_can_be_written(tmp_path):
@@ -145,7 +133,7 @@ def test_check_output_accepts_what_can_be_written(tmp_path):
 def test_tables_writes_into_an_existing_folder(tmp_path, capsys):
     (tmp_path / "metrics").mkdir()
     (tmp_path / "t").mkdir()
-    rc, _, err = _cli(["tables", "--metrics-dir", tmp_path / "metrics", "--out", tmp_path / "t"], capsys)
+    rc, _, err = run_cli(["tables", "--metrics-dir", tmp_path / "metrics", "--out", tmp_path / "t"], capsys)
     assert rc == 0, err
     assert (tmp_path / "t" / "table2_comparison.md").is_file()
 
@@ -165,10 +153,10 @@ def test_bench_refuses_bad_flags_before_timing(monkeypatch, tmp_path, capsys, ar
         raise AssertionError("benchmark_model called")
 
     monkeypatch.setattr(yopo.bench, "benchmark_model", never)
-    rc, _, err = _cli(["bench", "--variant", "tiny", "--images", "1", "--device", "cpu",
+    rc, _, err = run_cli(["bench", "--variant", "tiny", "--images", "1", "--device", "cpu",
                        *[a.format(tmp=tmp_path) for a in argv]], capsys)
     assert rc == 2, err
-    _one_error(err, *names)
+    one_error(err, *names)
 
 
 # --------------------------------------------------------------------------- download
@@ -192,20 +180,20 @@ def _zip(tmp_path) -> Path:
 
 
 def test_download_usage_errors_name_the_missing_flags(tmp_path, capsys):
-    rc, _, err = _cli(["download", "--pack", tmp_path, "--flavour", "real"], capsys)
+    rc, _, err = run_cli(["download", "--pack", tmp_path, "--flavour", "real"], capsys)
     assert rc == 2
-    _one_error(err, "--pack needs --flavour and --out")
+    one_error(err, "--pack needs --flavour and --out")
     src = _sources(tmp_path, url=None, sha256=None, dest="D", strip=True)
-    rc, _, err = _cli(["download", "--sources", src, "--dataset", "ds", "--out", tmp_path / "o.zip"], capsys)
+    rc, _, err = run_cli(["download", "--sources", src, "--dataset", "ds", "--out", tmp_path / "o.zip"], capsys)
     assert rc == 2
-    _one_error(err, "--sources needs --dataset and --archive")
+    one_error(err, "--sources needs --dataset and --archive")
 
 
 def test_extract_takes_dest_and_strip_from_a_sources_entry_without_url(tmp_path, capsys):
     """HouseCat6D's archives have url: null (placed by hand): extraction still uses the entry."""
     archive = _zip(tmp_path)
     src = _sources(tmp_path, url=None, sha256=None, dest="Sub", strip=False)
-    rc, _, err = _cli(["download", "--sources", src, "--dataset", "ds", "--archive", "a.zip", "--extract", archive,
+    rc, _, err = run_cli(["download", "--sources", src, "--dataset", "ds", "--archive", "a.zip", "--extract", archive,
                        "--dest", tmp_path / "data"], capsys)
     assert rc == 0, err
     assert (tmp_path / "data" / "Sub" / "top" / "x.txt").read_text() == "x"  # strip: false keeps top/
@@ -214,7 +202,7 @@ def test_extract_takes_dest_and_strip_from_a_sources_entry_without_url(tmp_path,
 @pytest.mark.parametrize("null", ["null", "None", ""])
 def test_sha256_null_on_the_command_line_means_not_given(tmp_path, capsys, null):
     (tmp_path / "src.bin").write_bytes(b"payload")
-    rc, _, err = _cli(["download", "--url", (tmp_path / "src.bin").as_uri(), "--sha256", null,
+    rc, _, err = run_cli(["download", "--url", (tmp_path / "src.bin").as_uri(), "--sha256", null,
                        "--out", tmp_path / "d.bin", "--no-progress"], capsys)
     assert rc == 0, err
     assert (tmp_path / "d.bin").read_bytes() == b"payload"
@@ -224,11 +212,11 @@ def test_download_enforces_the_sources_entry_sha256(tmp_path, capsys):
     (tmp_path / "src.bin").write_bytes(b"payload")
     url = (tmp_path / "src.bin").as_uri()
     src = _sources(tmp_path, url=url, sha256="0" * 64, dest="D", strip=True)
-    rc, _, err = _cli(["download", "--sources", src, "--dataset", "ds", "--archive", "a.zip", "--out",
+    rc, _, err = run_cli(["download", "--sources", src, "--dataset", "ds", "--archive", "a.zip", "--out",
                        tmp_path / "d.bin", "--no-progress", "--retries", "0"], capsys)
     assert rc == 2 and not (tmp_path / "d.bin").exists(), err
     good = _sources(tmp_path, url=url, sha256=hashlib.sha256(b"payload").hexdigest(), dest="D", strip=True)
-    rc, _, err = _cli(["download", "--sources", good, "--dataset", "ds", "--archive", "a.zip", "--out",
+    rc, _, err = run_cli(["download", "--sources", good, "--dataset", "ds", "--archive", "a.zip", "--out",
                        tmp_path / "d.bin", "--no-progress"], capsys)
     assert rc == 0 and (tmp_path / "d.bin").read_bytes() == b"payload", err
 
@@ -244,7 +232,7 @@ def test_evaluate_flags_override_the_params_selection(tmp_path, capsys):
 
     write_predictions(tmp_path / "p.npz", [_record("a", 3), _record("b", 2)])
     out = tmp_path / "m.json"
-    rc, _, err = _cli(["evaluate", tmp_path / "p.npz", "--out", out, "--top-n", "1", "--score-threshold", "0.75"],
+    rc, _, err = run_cli(["evaluate", tmp_path / "p.npz", "--out", out, "--top-n", "1", "--score-threshold", "0.75"],
                       capsys)
     assert rc == 0, err
     m = json.loads(out.read_text())
@@ -270,11 +258,11 @@ def test_evaluate_convention_flag_overrides_the_params(tmp_path, capsys):
          "pred_scores": np.array([0.9, 0.8]), "pred_RTs": RT, "pred_scales": size / s[:, None]}
     (tmp_path / "results_test_scene_1_0000.pkl").write_bytes(pickle.dumps(d))
     pkl = tmp_path / "results_test_scene_1_0000.pkl"
-    rc, _, err = _cli(["evaluate", pkl, "--out", tmp_path / "a.json"], capsys)
+    rc, _, err = run_cli(["evaluate", pkl, "--out", tmp_path / "a.json"], capsys)
     assert rc == 0, err
-    rc, _, err = _cli(["evaluate", pkl, "--out", tmp_path / "m.json", "--convention", "metric"], capsys)
+    rc, _, err = run_cli(["evaluate", pkl, "--out", tmp_path / "m.json", "--convention", "metric"], capsys)
     assert rc == 2 and not (tmp_path / "m.json").exists()
-    _one_error(err, "--convention srt or auto")
+    one_error(err, "--convention srt or auto")
 
 
 @pytest.mark.parametrize("n", [5, 6])
@@ -284,7 +272,7 @@ def test_evaluate_lists_at_most_five_source_files(tmp_path, capsys, n):
     for i in range(n):
         write_predictions(tmp_path / f"p{i}.npz", [_record(f"img{i}")])
     out = tmp_path / "out" / "m.json"
-    rc, _, err = _cli(["evaluate", *[tmp_path / f"p{i}.npz" for i in range(n)], "--out", out], capsys)
+    rc, _, err = run_cli(["evaluate", *[tmp_path / f"p{i}.npz" for i in range(n)], "--out", out], capsys)
     assert rc == 0, err
     listed = json.loads(out.read_text())["source_files"]
     names = [str(tmp_path / f"p{i}.npz") for i in range(5)]
@@ -295,7 +283,7 @@ def test_evaluate_draws_viz_count_images_into_an_existing_viz_dir(two_images, tm
     preds, root = two_images
     viz = tmp_path / "v"
     viz.mkdir()
-    rc, out, err = _cli(["evaluate", preds, "--out", tmp_path / "m.json", "--image-root", root, "--viz-dir", viz,
+    rc, out, err = run_cli(["evaluate", preds, "--out", tmp_path / "m.json", "--image-root", root, "--viz-dir", viz,
                          "--viz-count", "1"], capsys)
     assert rc == 0, err
     assert [p.name for p in viz.iterdir()] == ["s_0000_cuboids.png"] and f"{viz}: 1 visualisations" in out
@@ -306,7 +294,7 @@ def test_evaluate_draws_viz_count_images_into_an_existing_viz_dir(two_images, tm
 
 def test_viz_draws_only_the_named_images(two_images, tmp_path, capsys):
     preds, root = two_images
-    rc, out, err = _cli(["viz", preds, "--image-root", root, "--out", tmp_path / "v", "--image-id", "s/0001"],
+    rc, out, err = run_cli(["viz", preds, "--image-root", root, "--out", tmp_path / "v", "--image-id", "s/0001"],
                         capsys)
     assert rc == 0, err
     assert sorted(p.name for p in (tmp_path / "v").iterdir()) == ["s_0001_cuboids.png"]
@@ -315,9 +303,9 @@ def test_viz_draws_only_the_named_images(two_images, tmp_path, capsys):
 
 def test_viz_names_the_predictions_file_of_an_unknown_image_id(two_images, tmp_path, capsys):
     preds, root = two_images
-    rc, out, err = _cli(["viz", preds, "--image-root", root, "--out", tmp_path / "v", "--image-id", "s/0009"], capsys)
+    rc, out, err = run_cli(["viz", preds, "--image-root", root, "--out", tmp_path / "v", "--image-id", "s/0009"], capsys)
     assert rc == 2 and out == "" and not (tmp_path / "v").exists()
-    _one_error(err, f"{preds}: image 's/0009' is not in the predictions")
+    one_error(err, f"{preds}: image 's/0009' is not in the predictions")
 
 
 # --------------------------------------------------------------------------- init
@@ -327,16 +315,16 @@ def test_init_gives_the_heads_model_num_classes_over_the_category_set(tmp_path, 
     from yopo.model import checkpoints as ck
 
     out = tmp_path / "init.pth"
-    rc, _, err = _cli(["init", "--from-scratch", "--variant", "tiny", "--set", "model.num_classes=3",
+    rc, _, err = run_cli(["init", "--from-scratch", "--variant", "tiny", "--set", "model.num_classes=3",
                        "--categories", "housecat", "--out", out], capsys)
     assert rc == 0, err
     assert ck.load_state_dict_file(out)["transformer.decoder.class_embed.0.weight"].shape[0] == 3
 
 
 def test_init_fetch_of_an_unknown_source_names_it(tmp_path, capsys):
-    rc, _, err = _cli(["init", "--fetch", "nope", "--dest", tmp_path / "w.pth"], capsys)
+    rc, _, err = run_cli(["init", "--fetch", "nope", "--dest", tmp_path / "w.pth"], capsys)
     assert rc == 2 and not (tmp_path / "w.pth").exists()
-    _one_error(err, "unknown source 'nope'", "--list")
+    one_error(err, "unknown source 'nope'", "--list")
 
 
 # --------------------------------------------------------------------------- predict
@@ -348,10 +336,10 @@ def test_init_fetch_of_an_unknown_source_names_it(tmp_path, capsys):
     (["{tmp}/a.png", "--index", "{tmp}", "--intrinsics", "real"], ["give either image files/folders or --index"]),
 ])
 def test_predict_usage_errors_come_before_the_checkpoint(tmp_path, capsys, argv, names):
-    rc, _, err = _cli(["predict", "--checkpoint", tmp_path / "no.pt", "--out", tmp_path / "p.npz",
+    rc, _, err = run_cli(["predict", "--checkpoint", tmp_path / "no.pt", "--out", tmp_path / "p.npz",
                        *[a.format(tmp=tmp_path) for a in argv]], capsys)
     assert rc == 2
-    _one_error(err, *names)
+    one_error(err, *names)
 
 
 class _Stop(Exception):
@@ -409,7 +397,7 @@ def test_synth_flags_replace_the_params_seed_and_size(tmp_path, capsys):
 
     syn = load_params(DEFAULT_PARAMS)["data"]["synthetic"]
     assert syn["seed"] != 5 and syn["height"] != 64  # each flag changes something
-    rc, _, err = _cli(["synth", "--out", tmp_path / "cli", "--flavour", "real", "--split", "test", "--num", "1",
+    rc, _, err = run_cli(["synth", "--out", tmp_path / "cli", "--flavour", "real", "--split", "test", "--num", "1",
                        "--seed", "5", "--width", "80", "--height", "64", "--quiet"], capsys)
     assert rc == 0, err
     generate_dataset(tmp_path / "ref", "real", "test", 1, seed=5, width=80, height=64, progress=False,
