@@ -14,16 +14,8 @@ import torch
 
 from yopo.io import DataError, YopoError, safe_torch_load
 from yopo.model import checkpoints as ck
-from yopo.model.dino import DINO
 
-TINY = dict(backbone="resnet_tiny", hidden_dim=64, nheads=4, enc_layers=1, dec_layers=2, dim_feedforward=64,
-            num_queries=20)
-
-
-def _tiny(**kw: object) -> DINO:
-    torch.manual_seed(0)
-    return DINO(**(TINY | {"num_classes": 91} | kw))
-
+from model_builders import detrex_heads, tiny_dino
 
 def _swin_backbone_sd() -> dict[str, torch.Tensor]:
     """The keys of an ImageNet Swin backbone file (no detector parts)."""
@@ -94,7 +86,7 @@ def test_a_dict_with_non_tensor_values_is_not_a_state_dict(tmp_path):
 def test_a_swin_backbone_file_is_recognised_and_refused_as_a_detector(tmp_path):
     sd = _swin_backbone_sd()
     assert ck.detect_layout(sd) == "swin_backbone"
-    model = _tiny()
+    model = tiny_dino()
     before = {k: v.clone() for k, v in model.state_dict().items()}
     with pytest.raises(DataError, match="layout 'swin_backbone' cannot be loaded into a detector"):
         ck.load_official_into(model, sd, strict=False)
@@ -120,18 +112,18 @@ def test_detrex_extra_level_goes_to_the_last_input_projection():
 def test_aliases_of_one_storage_load_even_with_a_nan():
     """The official file stores a shared head once: its aliases are views of one storage, equal
     even where a value is NaN (torch.equal would call them different)."""
-    src = _tiny()
+    src = tiny_dino()
     with torch.no_grad():
         src.class_embed[0].bias[3] = float("nan")
     sd = src.state_dict()  # distinct tensors per alias, one storage
     assert sd["class_embed.0.bias"] is not sd["class_embed.1.bias"]
-    dst = _tiny()
+    dst = tiny_dino()
     info = ck.load_official_into(dst, sd)
     assert info["missing"] == [] and math.isnan(dst.transformer.decoder.class_embed[1].bias[3].item())
 
 
 def test_every_alias_of_a_shared_tensor_is_compared():
-    model = _tiny()
+    model = tiny_dino()
     sd = {k: v.clone() for k, v in model.state_dict().items()}
     odd = "transformer.decoder.bbox_embed.1.layers.2.bias"  # the second alias in state-dict order
     sd[odd] = sd[odd] + 1.0
@@ -140,22 +132,14 @@ def test_every_alias_of_a_shared_tensor_is_compared():
 
 
 def _detrex_file(tmp_path, num_dec_layers=2, dim=64):
-    """A detrex-layout file with distinct per-layer heads (value = layer; index num_dec_layers =
-    the encoder head) and a level embedding."""
-    sd = {"transformer.level_embeds": torch.full((4, dim), 0.5)}
-    for layer in range(num_dec_layers + 1):
-        sd[f"class_embed.{layer}.weight"] = torch.full((80, dim), float(layer))
-        sd[f"class_embed.{layer}.bias"] = torch.full((80,), float(layer))
-        for i, (out, inp) in enumerate(((dim, dim), (dim, dim), (4, dim))):
-            sd[f"bbox_embed.{layer}.layers.{i}.weight"] = torch.full((out, inp), float(layer))
-            sd[f"bbox_embed.{layer}.layers.{i}.bias"] = torch.full((out,), float(layer))
+    """A detrex-layout file with distinct per-layer heads and a level embedding of 0.5."""
     path = tmp_path / "dino_r50_4scale_12ep_49_2AP.pth"
-    torch.save({"model": sd}, path)
+    torch.save({"model": detrex_heads(num_dec_layers, dim, level_embed=0.5)}, path)
     return path
 
 
 def test_make_init_from_a_detrex_file_uses_the_models_layer_count_and_shares_the_last_head(tmp_path):
-    model = _tiny(num_classes=5)
+    model = tiny_dino(num_classes=5)
     _, rep_path, report = ck.make_init(model, tmp_path / "init.pth", "detrex_r50_4scale", _detrex_file(tmp_path))
     rep = json.loads(rep_path.read_text())
     assert rep["source"]["note"] == "detrex per-layer heads: layer 1's box head used for all layers (shared-head model)"
@@ -169,7 +153,7 @@ def test_make_init_from_a_detrex_file_uses_the_models_layer_count_and_shares_the
 
 
 def test_make_init_checks_the_declared_sha256(tmp_path):
-    model = _tiny(num_classes=5)
+    model = tiny_dino(num_classes=5)
     path = tmp_path / "checkpoint0011_4scale.pth"
     torch.save({"model": model.state_dict()}, path)
     declared = ck.SOURCES["idea_r50_4scale"].sha256
@@ -189,7 +173,7 @@ def test_a_declared_source_without_weights_is_named():
 
 
 def test_tgt_embed_of_another_width_is_an_error_naming_the_key():
-    model = _tiny(num_classes=5)
+    model = tiny_dino(num_classes=5)
     sd = dict(model.state_dict())
     sd["transformer.tgt_embed.weight"] = torch.zeros(900, 32)  # 900 queries of width 32, model: (20, 64)
     with pytest.raises(DataError, match=r"transformer\.tgt_embed\.weight: shape \(900, 32\) in the COCO checkpoint, \(20, 64\)"):
@@ -197,7 +181,7 @@ def test_tgt_embed_of_another_width_is_an_error_naming_the_key():
 
 
 def test_report_lists_ignored_and_new_keys_and_the_checkpoint_keeps_its_meta(tmp_path):
-    model = _tiny(num_classes=5)
+    model = tiny_dino(num_classes=5)
     sd = dict(model.state_dict())
     del sd["transformer.level_embed"]
     sd["extra.weight"] = torch.zeros(3)

@@ -10,14 +10,7 @@ from yopo.io import DataError
 from yopo.model import checkpoints as ck
 from yopo.model.dino import DINO
 
-TINY = dict(backbone="resnet_tiny", hidden_dim=64, nheads=4, enc_layers=1, dec_layers=2, dim_feedforward=64,
-            num_queries=20)
-
-
-def _tiny(**kw: object) -> DINO:
-    torch.manual_seed(0)
-    return DINO(**(TINY | {"num_classes": 91} | kw))
-
+from model_builders import detrex_heads, tiny_dino
 
 def _unshared_idea_sd(model: DINO) -> dict[str, torch.Tensor]:
     """The model's state dict as an IDEA DINO trained with unshared heads writes it: one value
@@ -30,14 +23,14 @@ def _unshared_idea_sd(model: DINO) -> dict[str, torch.Tensor]:
 
 
 def test_unshared_heads_into_a_shared_model_are_an_error_naming_the_keys():
-    model = _tiny()
+    model = tiny_dino()
     before = {k: v.clone() for k, v in model.state_dict().items()}
     with pytest.raises(DataError, match=r"bbox_embed\.0\.layers\.2\.bias differs from .*bbox_embed\.1\.layers\.2\.bias.*unshared"):
         ck.load_official_into(model, _unshared_idea_sd(model))
     # nothing was loaded
     assert all(torch.equal(v, before[k]) for k, v in model.state_dict().items())
     # the same file loads into a model with per-layer heads, every value landing
-    unshared = _tiny(share_heads=False)
+    unshared = tiny_dino(share_heads=False)
     sd = _unshared_idea_sd(unshared)
     info = ck.load_official_into(unshared, sd)
     assert info["missing"] == [] and info["unexpected"] == []
@@ -45,7 +38,7 @@ def test_unshared_heads_into_a_shared_model_are_an_error_naming_the_keys():
 
 
 def test_shared_heads_with_equal_values_still_load():
-    model = _tiny()
+    model = tiny_dino()
     sd = {k: v.clone() for k, v in model.state_dict().items()}  # separate (equal) tensors per alias
     sd = {k: v + 0.5 for k, v in sd.items()}
     assert ck.load_official_into(model, sd)["missing"] == []
@@ -53,47 +46,34 @@ def test_shared_heads_with_equal_values_still_load():
 
 
 def test_init_from_coco_refuses_per_layer_box_heads_for_a_shared_model():
-    source = _unshared_idea_sd(_tiny())
-    target = _tiny(num_classes=6)
+    source = _unshared_idea_sd(tiny_dino())
+    target = tiny_dino(num_classes=6)
     with pytest.raises(DataError, match=r"bbox_embed\.0\.layers\.2\.bias differs from .*unshared"):
         ck.init_from_coco(target, source)
 
 
-def _detrex_heads(num_dec_layers: int = 2, dim: int = 64) -> dict[str, torch.Tensor]:
-    """detrex-layout class / box heads with a distinct value per layer (index num_dec_layers =
-    the encoder head)."""
-    sd: dict[str, torch.Tensor] = {"transformer.level_embeds": torch.zeros(4, dim)}
-    for layer in range(num_dec_layers + 1):
-        sd[f"class_embed.{layer}.weight"] = torch.full((80, dim), float(layer))
-        sd[f"class_embed.{layer}.bias"] = torch.full((80,), float(layer))
-        for i, (out, inp) in enumerate(((dim, dim), (dim, dim), (4, dim))):
-            sd[f"bbox_embed.{layer}.layers.{i}.weight"] = torch.full((out, inp), float(layer))
-            sd[f"bbox_embed.{layer}.layers.{i}.bias"] = torch.full((out,), float(layer))
-    return sd
-
-
 def test_detrex_into_a_shared_model_uses_the_last_layer_with_a_note_as_make_init():
-    model = _tiny()
-    info = ck.load_official_into(model, _detrex_heads(), strict=False)
+    model = tiny_dino()
+    info = ck.load_official_into(model, detrex_heads(), strict=False)
     assert info["note"] == "detrex per-layer heads: layer 1's box head used for all layers (shared-head model)"
     assert model.bbox_embed[0].layers[2].bias[0].item() == 1.0 and model.class_embed[0].bias[1].item() == 1.0
     assert model.transformer.enc_out_bbox_embed.layers[2].bias[0].item() == 2.0
     # a per-layer model keeps every layer, without a note
-    unshared = _tiny(share_heads=False)
-    info = ck.load_official_into(unshared, _detrex_heads(), strict=False)
+    unshared = tiny_dino(share_heads=False)
+    info = ck.load_official_into(unshared, detrex_heads(), strict=False)
     assert "note" not in info
     assert [unshared.bbox_embed[k].layers[2].bias[0].item() for k in range(2)] == [0.0, 1.0]
 
 
 def test_detrex_class_heads_with_another_class_count_name_the_key():
-    sd = _detrex_heads()
+    sd = detrex_heads()
     sd["class_embed.1.weight"] = torch.zeros(10, 64)
     with pytest.raises(DataError, match=r"class_embed\.1\.weight: 10 class rows, expected 80"):
         ck.detrex_to_idea(sd, 2)
 
 
 def test_a_ddp_prefix_is_removed_from_a_state_dict_mapping_too():
-    model = _tiny()
+    model = tiny_dino()
     sd = {f"module.{k}": v + 0.25 for k, v in model.state_dict().items()}
     info = ck.load_official_into(model, sd)
     assert info["layout"] == "idea" and info["missing"] == [] and info["unexpected"] == []

@@ -6,7 +6,6 @@ import numpy as np
 import pytest
 import torch
 
-from yopo.config import load_params
 from yopo.geometry.camera import backproject, project
 from yopo.geometry.rotations import (
     geodesic_angle,
@@ -18,6 +17,8 @@ from yopo.geometry.rotations import (
 )
 from yopo.model.pose_head import PoseHead, centre_from_offset, centre_to_pixels, select_class_slice
 from yopo.model.yopo import build_model, image_sizes_from_masks
+
+from model_builders import tiny_yopo_params
 
 torch.manual_seed(0)
 
@@ -168,13 +169,6 @@ def test_class_wise_slice_selection():
 # ------------------------------------------------------------------ assembled model
 
 
-def _tiny_params(**pose):
-    p = load_params(variant="tiny", validate_variants=False)
-    p["model"].update(hidden_dim=32, nheads=2, enc_layers=1, dec_layers=2, dim_feedforward=64, num_queries=10)
-    p["model"]["pose_head"].update(pose)
-    return p
-
-
 def _batch(b=2, h=64, w=96):
     images = torch.randn(b, 3, h, w)
     masks = torch.zeros(b, h, w, dtype=torch.bool)
@@ -199,7 +193,7 @@ def _batch(b=2, h=64, w=96):
 def test_model_outputs_pose_at_every_stage_and_grads_reach_every_branch():
     from yopo.train.losses import build_criterion, total_loss
 
-    p = _tiny_params()
+    p = tiny_yopo_params()
     model = build_model(p, num_classes=6)
     model.train()
     # break the zero init of the last layers so gradients reach every layer in one step
@@ -229,7 +223,7 @@ def test_each_layer_gets_its_own_heads_outputs(share_heads):
     the heads applied to that layer alone (and each image's own K and size must be used)."""
     from yopo.model.denoising import split_dn
 
-    p = _tiny_params()
+    p = tiny_yopo_params()
     p["model"]["share_heads"] = share_heads
     model = build_model(p, num_classes=6).train()
     for mlp in (model.pose_head.center, model.pose_head.depth, model.pose_head.rot, model.pose_head.size):
@@ -254,7 +248,7 @@ def test_each_layer_gets_its_own_heads_outputs(share_heads):
 
 
 def test_pose_head_disabled_is_plain_dino():
-    p = _tiny_params(enabled=False)
+    p = tiny_yopo_params(enabled=False)
     model = build_model(p, num_classes=91).eval()
     assert not hasattr(model, "pose_head")
     images, masks, _, _ = _batch()
@@ -267,11 +261,11 @@ def test_build_model_needs_num_classes():
     from yopo.io import ConfigError
 
     with pytest.raises(ConfigError, match="num_classes"):
-        build_model(_tiny_params())
+        build_model(tiny_yopo_params())
 
 
 def test_forward_requires_intrinsics():
-    model = build_model(_tiny_params(), num_classes=6).eval()
+    model = build_model(tiny_yopo_params(), num_classes=6).eval()
     images, masks, _, _ = _batch()
     with pytest.raises(ValueError, match="intrinsics"):
         model(images, masks)

@@ -6,25 +6,19 @@ from __future__ import annotations
 import pytest
 import torch
 
-from yopo.config import load_params
 from yopo.model.denoising import num_dn_groups, prepare_cdn
 from yopo.model.pose_head import PoseHead, select_class_slice
 from yopo.model.yopo import build_model, image_sizes_from_masks
 
+from model_builders import tiny_yopo_params
+
 K0 = torch.tensor([[591.0, 0.0, 322.5], [0.0, 590.0, 244.0], [0.0, 0.0, 1.0]])
-
-
-def _tiny_params(**pose):
-    p = load_params(variant="tiny", validate_variants=False)
-    p["model"].update(hidden_dim=32, nheads=2, enc_layers=1, dec_layers=2, dim_feedforward=64, num_queries=10)
-    p["model"]["pose_head"].update(pose)
-    return p
 
 
 @pytest.fixture(scope="module")
 def tiny_yopo():
     torch.manual_seed(0)
-    model = build_model(_tiny_params(), num_classes=6).eval()
+    model = build_model(tiny_yopo_params(), num_classes=6).eval()
     # random last layers (not the zero init) so that every input reaches the outputs
     for head in (model.pose_head, model.interm_pose_head):
         for mlp in (head.center, head.depth, head.rot, head.size):
@@ -96,7 +90,7 @@ def test_bad_intrinsics_and_image_sizes_shapes_are_named(tiny_yopo):
 
 
 def test_build_model_dataset_class_count_wins_and_the_head_is_on_by_default():
-    p = _tiny_params()
+    p = tiny_yopo_params()
     p["model"]["num_classes"] = 91
     del p["model"]["pose_head"]["enabled"]
     model = build_model(p, num_classes=6)
