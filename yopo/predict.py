@@ -179,7 +179,7 @@ class Predictor:
         if n is not None and n != cats.num_classes:  # yopo train builds the head with the set's class count
             raise ConfigError(f"{checkpoint}: the weights predict {n} classes but category set {cat_name!r} has "
                               f"{cats.num_classes} ({', '.join(cats.classes)}); check --categories")
-        model = build_model(params, num_classes=n if n is not None else cats.num_classes)
+        model = build_model(params, num_classes=cats.num_classes)  # the weights' count, checked above
         own = model.state_dict()
         missing = sorted(set(own) - set(state))
         unexpected = sorted(set(state) - set(own))

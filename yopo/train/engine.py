@@ -340,12 +340,12 @@ class Trainer:
 
     def _oom_message(self) -> str:
         b, w, a = self.s.batch_size_per_gpu, self.dist.world_size, self.accum
-        half = max(1, b // 2)
         where = "GPU" if self.device.type == "cuda" else self.device.type.upper()
         head = (f"out of {where} memory at step {self.global_step + 1} with train.batch_size_per_gpu={b} "
                 f"(global batch {self.s.global_batch_size} = {b} x {w} GPU(s) x {a} accumulation step(s)). ")
         if b == 1:  # nothing left to move into accumulation
             return head + "train.batch_size_per_gpu is already 1: lower train.input_size or use a smaller backbone."
+        half = b // 2
         return (head +
                 f"Lower train.batch_size_per_gpu (e.g. to {half}) and keep train.global_batch_size="
                 f"{self.s.global_batch_size}: gradient accumulation is derived and grows to "
