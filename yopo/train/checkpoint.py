@@ -192,11 +192,19 @@ def set_aside(run_dir: str | Path, stamp: str) -> Path:
     """Move everything in ``run_dir`` (checkpoints, metrics, weights) to ``run_dir/superseded/<stamp>/``.
 
     Used when a resumed run folder turns out to hold another configuration's run: it is kept, not
-    deleted, and the new run starts from an empty folder.
+    deleted, and the new run starts from an empty folder. A stamp already taken (two set-asides
+    within the stamp's one-second resolution) gets a suffix: ``<stamp>-1``, ``<stamp>-2``, ...
     """
     run_dir = Path(run_dir)
-    dest = run_dir / "superseded" / stamp
-    dest.mkdir(parents=True, exist_ok=False)
+    (run_dir / "superseded").mkdir(parents=True, exist_ok=True)
+    dest, n = run_dir / "superseded" / stamp, 0
+    while True:
+        try:
+            dest.mkdir(exist_ok=False)
+            break
+        except FileExistsError:
+            n += 1
+            dest = run_dir / "superseded" / f"{stamp}-{n}"
     for entry in sorted(run_dir.iterdir()):
         if entry.name != "superseded":
             entry.rename(dest / entry.name)
