@@ -126,7 +126,7 @@ train:
   lr_gamma: 0.1
   global_batch_size: 16       # = batch_size_per_gpu x GPUs x accumulation steps
   batch_size_per_gpu: 4
-  amp: true                   # bf16 autocast on CUDA (ignored on CPU)
+  amp: true                   # autocast on CUDA in train.amp_dtype (CPU: see train.amp_cpu)
   input_size: null            # null: native resolution; [width, height] resizes (K scaled)
   augment:
     enabled: true             # Aug (Table 3): random pixel translations and horizontal flips
@@ -137,6 +137,9 @@ train:
     exact_cut_boxes: true     # true: box of an object cut by a translation = box of its visible mask pixels
                               # (decodes the mask for those images); false: the shifted box clipped (DETR crop)
   amp_dtype: bfloat16         # bfloat16 (no grad scaler) | float16 (with a GradScaler)
+  amp_cpu: false              # bf16 autocast on CPU too (needs amp_dtype bfloat16): false | true | auto (on where the
+                              # CPU has native bf16, AVX512-BF16 or AMX: on a Zen 5 host tiny's step 1.24x, its loop
+                              # 1.08x faster; emulated elsewhere, 7x slower); off by default: float32 on every host
   lr_schedule: step           # step: DINO StepLR (lr_drop_epochs, lr_gamma) | cosine (to lr x min_lr_ratio) |
                               # wsd: constant, then linear from the first of lr_drop_epochs to lr x min_lr_ratio at the end
   min_lr_ratio: 0.0           # cosine and wsd: final lr as a fraction of lr

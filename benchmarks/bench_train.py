@@ -7,6 +7,7 @@ GPU (``--device cuda``, code path only where no GPU is present): the paper's R50
 
     python benchmarks/bench_train.py                         # tiny on CPU, 2 threads
     python benchmarks/bench_train.py --threads 1 --steps 5
+    python benchmarks/bench_train.py --batch 2 --set train.amp_cpu=true   # bf16 autocast on CPU
     python benchmarks/bench_train.py --device cuda           # R50, batch 4, one GPU
 
 Each configuration runs 1 warm-up step plus ``--steps`` timed steps (median and mean reported)
@@ -141,7 +142,7 @@ def main(argv=None) -> int:
     out = {
         "device": str(dev), "variant": variant or "base", "backbone": params["model"]["backbone"],
         "params_M": round(sum(p.numel() for p in model.parameters()) / 1e6, 3), "batch": a.batch,
-        "input_size": [W, H], "threads": a.threads, "amp": bool(cuda and st.amp), "steps": len(times),
+        "input_size": [W, H], "threads": a.threads, "amp": tr.use_amp, "steps": len(times),
         "ms_per_step_median": round(1000 * med, 1), "ms_per_step_mean": round(1000 * statistics.mean(times), 1),
         "images_per_s": round(a.batch / med, 2),
         # CPU seconds of all threads per step: on a shared machine, CPU / threads estimates the

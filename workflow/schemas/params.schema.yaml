@@ -241,6 +241,7 @@ properties:
           max_size: {type: integer, minimum: 16, default: 1333}
           exact_cut_boxes: {type: boolean, default: true}
       amp_dtype: {enum: [bfloat16, float16], default: bfloat16}
+      amp_cpu: {enum: [false, true, auto], default: false}
       lr_schedule: {enum: [step, cosine, wsd], default: step}
       min_lr_ratio: {type: number, minimum: 0, maximum: 1, default: 0.0}
       warmup_steps: {$ref: "#/$defs/nonneg_int", default: 0}

@@ -76,9 +76,18 @@ class TrainResult:
     model_path: Path | None = None
 
 
+def cpu_has_native_bf16() -> bool:
+    """Whether this CPU multiplies bf16 matrices natively (AVX512-BF16 or AMX tiles).
+
+    Elsewhere oneDNN emulates bf16, and a bf16 autocast step of ``tiny`` took 7x the float32 step
+    (oneDNN held to AVX2 on a Zen 5 host, ``ONEDNN_MAX_CPU_ISA=AVX2``)."""
+    checks = [getattr(torch.cpu, name, None) for name in ("_is_avx512_bf16_supported", "_is_amx_tile_supported")]
+    return any(bool(check()) for check in checks if check is not None)
+
+
 def _autocast(device: torch.device, enabled: bool, dtype: str) -> contextlib.AbstractContextManager:
-    if device.type == "cuda" and enabled:
-        return torch.autocast("cuda", dtype=getattr(torch, dtype))
+    if enabled:
+        return torch.autocast(device.type, dtype=getattr(torch, dtype))
     return contextlib.nullcontext()
 
 
@@ -131,7 +140,7 @@ class Trainer:
         self.accum = derive_accumulation(settings.global_batch_size, settings.batch_size_per_gpu, self.dist.world_size)
         if settings.amp_dtype not in ("bfloat16", "float16"):
             raise ConfigError(f"train.amp_dtype: {settings.amp_dtype!r} is not allowed; allowed values: 'bfloat16', 'float16'")
-        self.use_amp = bool(settings.amp and self.device.type == "cuda")
+        self.use_amp = bool(settings.amp and self.device.type == "cuda") or self._cpu_autocast(settings)
         self.raw_model = model
         # Seed the global RNGs per rank (the model's random draws, e.g. DN noise, then differ between
         # ranks as they would between the images of one big batch); the model weights are already
@@ -176,6 +185,25 @@ class Trainer:
         self._resume_rng: dict[str, Any] | None = None
         self._start_word = "resuming"  # the first log line's word for a loaded run ("continuing the branch")
         self.schedule.apply(self.optimizer, 0)
+
+    def _cpu_autocast(self, settings: TrainSettings) -> bool:
+        """Whether the CPU step runs in bf16 autocast (``train.amp_cpu``: false | true | auto)."""
+        if self.device.type != "cpu" or settings.amp_cpu is False:
+            return False
+        if settings.amp_cpu not in (True, "auto"):
+            raise ConfigError(f"train.amp_cpu: {settings.amp_cpu!r} is not allowed; allowed values: false, true, 'auto'")
+        if settings.amp_dtype != "bfloat16":
+            # CPU autocast runs without a gradient scaler here, which float16's narrow range needs
+            raise ConfigError(f"train.amp_cpu: {settings.amp_cpu!r} needs train.amp_dtype: bfloat16, "
+                              f"got {settings.amp_dtype!r}")
+        native = cpu_has_native_bf16()
+        if settings.amp_cpu == "auto":
+            return native
+        if not native and self.dist.is_main:
+            print("warning: train.amp_cpu: true on a CPU without native bf16 (AVX512-BF16 or AMX): the bf16 "
+                  "matrix products are emulated, and a step can be several times slower than in float32 "
+                  "(train.amp_cpu: auto turns it on only where it pays)", file=self.log_stream or sys.stdout, flush=True)
+        return True
 
     # ------------------------------------------------------------------ checkpoints
     @property

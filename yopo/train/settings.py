@@ -38,6 +38,7 @@ class TrainSettings:
     batch_size_per_gpu: int = 4
     amp: bool = True
     amp_dtype: str = "bfloat16"
+    amp_cpu: bool | str = False             # bf16 autocast on CPU too: false | true | "auto" (where the CPU has native bf16)
     seed: int = 42
     num_workers: int = 2
     ema_enabled: bool = False
@@ -76,7 +77,7 @@ def settings_from_params(params: Mapping[str, Any], finetune: bool = False) -> T
         lr_drop_epochs=tuple(tr["lr_drop_epochs"]), lr_gamma=tr["lr_gamma"], warmup_steps=tr.get("warmup_steps", 0),
         min_lr_ratio=tr.get("min_lr_ratio", 0.0),
         global_batch_size=tr["global_batch_size"], batch_size_per_gpu=tr["batch_size_per_gpu"], amp=tr["amp"],
-        amp_dtype=tr.get("amp_dtype", "bfloat16"), seed=int(params.get("seed", 42)),
+        amp_dtype=tr.get("amp_dtype", "bfloat16"), amp_cpu=tr.get("amp_cpu", False), seed=int(params.get("seed", 42)),
         num_workers=int(params.get("data", {}).get("loader", {}).get("num_workers", 2)),
         ema_enabled=bool(ema.get("enabled", False)), ema_decay=float(ema.get("decay", 0.9997)),
         ema_load_at_drop=bool(ema.get("load_at_drop", False)),
