@@ -139,7 +139,7 @@ train:
   amp_dtype: bfloat16         # bfloat16 (no grad scaler) | float16 (with a GradScaler)
   amp_cpu: false              # bf16 autocast on CPU too (needs amp_dtype bfloat16): false | true | auto (on where the
                               # CPU has native bf16, AVX512-BF16 or AMX: on a Zen 5 host tiny's step 1.24x, its loop
-                              # 1.08x faster; emulated elsewhere, 7x slower); off by default: float32 on every host
+                              # 1.03-1.31x faster; emulated elsewhere, 7x slower); off by default: float32 on every host
   lr_schedule: step           # step: DINO StepLR (lr_drop_epochs, lr_gamma) | cosine (to lr x min_lr_ratio) |
                               # wsd: constant, then linear from the first of lr_drop_epochs to lr x min_lr_ratio at the end
   min_lr_ratio: 0.0           # cosine and wsd: final lr as a fraction of lr
