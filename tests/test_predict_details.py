@@ -17,7 +17,6 @@ import pytest
 import torch
 
 from yopo.categories import HOUSECAT, NOCS
-from yopo.config import load_params
 from yopo.io import ConfigError, DataError
 from yopo.predict import (
     Predictor,
@@ -30,30 +29,21 @@ from yopo.predict import (
 )
 from yopo.postprocess import PostprocessOptions
 
-SMALL = ["model.enc_layers=1", "model.dec_layers=1", "model.hidden_dim=32", "model.nheads=2",
-         "model.dim_feedforward=64", "model.num_queries=10"]
+from model_files import SMALL_MODEL, tiny_params, write_model_file
+
 REAL = "real"
 
 
 @functools.lru_cache(maxsize=None)
 def _params_json(*overrides: str) -> str:
-    params = load_params(variant="tiny", overrides=[*SMALL, *overrides])
-    return json.dumps({k: v for k, v in params.items() if not k.startswith("_")})
+    return json.dumps(tiny_params(*SMALL_MODEL, *overrides))
 
 
 def _params(*overrides: str) -> dict:
     return json.loads(_params_json(*overrides))
 
 
-def _save(path, params, num_classes=6, category_set="nocs"):
-    """A model.pt as `yopo train` writes it: the weights and the params (and category set, unless None)."""
-    from yopo.model import build_model
-
-    torch.manual_seed(0)
-    extra = {"params_json": json.dumps(params)} | ({"category_set": category_set} if category_set else {})
-    torch.save({"format": "yopo-model", "version": 1, "model": build_model(params, num_classes=num_classes).state_dict(),
-                "extra": extra}, path)
-    return path
+_save = write_model_file
 
 
 @pytest.fixture(scope="module")

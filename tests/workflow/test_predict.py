@@ -14,6 +14,8 @@ from yopo.config import load_params
 from yopo.io import ConfigError, DataError
 from yopo.predict import Predictor, list_images, parse_intrinsics
 
+from model_files import tiny_params, write_model_file
+
 
 # --------------------------------------------------------------------------- intrinsics and inputs
 
@@ -61,16 +63,7 @@ def test_list_images_expands_folders_and_names_missing_paths(tmp_path):
 @pytest.fixture(scope="module")
 def checkpoint(tmp_path_factory):
     """model.pt of a randomly initialised tiny YOPO (160x120 input), with its params recorded."""
-    from yopo.model import build_model
-
-    params = load_params(variant="tiny", overrides=["train.input_size=[160, 120]"])
-    torch.manual_seed(0)
-    model = build_model(params, num_classes=6)
-    path = tmp_path_factory.mktemp("ckpt") / "model.pt"
-    params = {k: v for k, v in params.items() if not k.startswith("_")}
-    torch.save({"format": "yopo-model", "version": 1, "model": model.state_dict(),
-                "extra": {"params_json": json.dumps(params), "category_set": "nocs"}}, path)  # as yopo train
-    return path
+    return write_model_file(tmp_path_factory.mktemp("ckpt") / "model.pt", tiny_params("train.input_size=[160, 120]"))
 
 
 def _image(seed: int, w: int = 320, h: int = 240) -> np.ndarray:
