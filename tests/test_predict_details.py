@@ -43,13 +43,10 @@ def _params(*overrides: str) -> dict:
     return json.loads(_params_json(*overrides))
 
 
-_save = write_model_file
-
-
 @pytest.fixture(scope="module")
 def ckpt(tmp_path_factory):
     """model.pt of a 6-class NOCS model, 160x120 input."""
-    return _save(tmp_path_factory.mktemp("pd") / "model.pt", _params("train.input_size=[160, 120]"))
+    return write_model_file(tmp_path_factory.mktemp("pd") / "model.pt", _params("train.input_size=[160, 120]"))
 
 
 @pytest.fixture(scope="module")
@@ -91,9 +88,9 @@ def test_a_3x3_matrix_needs_the_last_row_0_0_1(tmp_path):
 
 
 def test_without_a_recorded_category_set_10_classes_are_housecat_and_6_nocs(tmp_path):
-    ten = Predictor.from_checkpoint(_save(tmp_path / "ten.pt", _params(), 10, category_set=None), device="cpu")
+    ten = Predictor.from_checkpoint(write_model_file(tmp_path / "ten.pt", _params(), 10, category_set=None), device="cpu")
     assert ten.categories.name == "housecat" and ten.categories.num_classes == 10
-    six = Predictor.from_checkpoint(_save(tmp_path / "six.pt", _params(), 6, category_set=None), device="cpu")
+    six = Predictor.from_checkpoint(write_model_file(tmp_path / "six.pt", _params(), 6, category_set=None), device="cpu")
     assert six.categories.name == "nocs"
 
 
