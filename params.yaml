@@ -275,7 +275,8 @@ variants:
       # is 2.5-7 points of IoU25 / 10cm ahead in four of five 20- and 60-minute joint runs (2.4-2.7
       # behind in the fifth; a sixth, an hour, level in IoU25 and 2.5 ahead in 10cm; a seventh, an hour
       # on a slower day, 7.2 / 2.8 below the sixth; an eighth, 56 min with the drop at a fixed step, 50.1 /
-      # 47.8), and level in two demos and 5 behind in a third
+      # 47.8), and level in two demos and 5 behind in a third. In bf16 autocast (train.amp_cpu) on a Zen 5
+      # host it makes 1.3x the images/s of tiny in bf16: 63.7 / 56.8 in an hour (docs/tiny_model.md)
       train: {batch_size_per_gpu: 4, global_batch_size: 4, lr: 2.8e-4, lr_backbone: 2.8e-4, warmup_steps: 25,
               pose_loss_warmup_start: 500, pose_loss_warmup_steps: 500}
   # ------------------------------------------------------------------- paper ablations (Tables 3-7)
