@@ -542,11 +542,13 @@ class Trainer:
                     lrs = [g["lr"] for g in self.optimizer.param_groups]
                     logger.step(self.global_step, epoch, s.epochs, losses, lrs[0], lrs[1] if len(lrs) > 1 else None,
                                 images=s.global_batch_size, grad_norm=gn)
+                    # evaluate before saving, so that a checkpoint at this step records its evaluation: a run
+                    # killed after it and resumed then neither evaluates the step again nor logs it twice
+                    if s.eval_every_steps and self.global_step % s.eval_every_steps == 0:
+                        self._evaluate(logger, epoch)
                     if self.step_in_epoch < self.steps_per_epoch and (self.global_step % s.checkpoint_every_steps == 0
                                                                       or self.global_step in s.keep_checkpoint_steps):
                         self.save(elapsed())
-                    if s.eval_every_steps and self.global_step % s.eval_every_steps == 0:
-                        self._evaluate(logger, epoch)
                 del it
                 if stopped:
                     logger.info(f"time budget train.max_minutes={s.max_minutes} reached at step {self.global_step} "

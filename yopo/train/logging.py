@@ -20,7 +20,8 @@ Files under the run folder (all rewritten atomically, so a reader never sees a t
 with ``-y``); a ``plots:`` entry in dvc.yaml makes it part of ``dvc plots show`` /
 ``dvc plots diff``. dvclive, when installed and enabled (``train.dvclive: true``), logs the same
 values under ``<run>/dvclive`` with ``Live(dvcyaml=False)`` so it never rewrites dvc.yaml, at
-dvclive step = the optimizer step (also after a resume).
+dvclive step = the optimizer step (also after a resume, which first drops the rows logged after the
+checkpoint from dvclive's tables, as from ``metrics/*.tsv``).
 
 On a terminal the progress is a tqdm bar; otherwise (Snakemake log files, SLURM) it is a
 plain line every ``log_every_steps`` with the loss terms, learning rate, images/s and ETA.
@@ -158,6 +159,8 @@ class TrainLogger:
             try:
                 from dvclive import Live
 
+                if start_step > 0:  # before Live reads them: dvclive appends to its tables on resume
+                    truncate_dvclive_after(self.run_dir / "dvclive", start_step)
                 # dvcyaml=False: never rewrite the project's dvc.yaml (pipeline_conventions pitfall 8).
                 self._live = Live(dir=str(self.run_dir / "dvclive"), dvcyaml=False, save_dvc_exp=False, resume=start_step > 0)
             except ImportError:
@@ -298,6 +301,39 @@ class TrainLogger:
         if self._live is not None:
             self._live.end()
             self._live = None
+
+
+def truncate_dvclive_after(live_dir: str | Path, step: int) -> list[Path]:
+    """Drop the rows after ``step`` from dvclive's metric tables (``<live_dir>/plots/metrics/**/*.tsv``).
+
+    dvclive's ``Live(resume=True)`` appends to those tables, so the steps that a killed run logged
+    after its last checkpoint would appear twice, out of order, once the resumed run logs them
+    again. :class:`TsvTable` does the same for ``metrics/*.tsv``. Tables without a ``step`` column
+    are left alone. Returns the tables rewritten (each atomically).
+    """
+    rewritten = []
+    for path in sorted((Path(live_dir) / "plots" / "metrics").rglob("*.tsv")):
+        with open(path, encoding="utf-8", newline="") as fh:
+            lines = fh.read().splitlines(keepends=True)
+        if not lines:
+            continue
+        header = lines[0].rstrip("\r\n").split("\t")
+        if "step" not in header:
+            continue
+        col = header.index("step")
+        kept = [lines[0]]
+        for line in lines[1:]:
+            cells = line.rstrip("\r\n").split("\t")
+            try:
+                if float(cells[col]) > step:
+                    continue
+            except (IndexError, ValueError):  # a torn or foreign row: keep it as it is
+                pass
+            kept.append(line)
+        if len(kept) < len(lines):
+            write_text_atomic(path, "".join(kept))
+            rewritten.append(path)
+    return rewritten
 
 
 def defined_or_none(v: Any) -> Any:
