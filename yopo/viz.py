@@ -92,8 +92,9 @@ def draw_record(image: np.ndarray, record: Mapping[str, Any], K: np.ndarray, sco
                               np.asarray(record["pred_size"])[keep]):
         draw_cuboid(out, R, t, s, K, PRED_COLOR)
         # as for the cuboid: no label for a centre behind the camera, not finite or far off (cv2 cannot place it)
-        if labels and _drawable(np.asarray(t, dtype=np.float64)[None], K) is not None:
-            u, v = _project(np.asarray(t)[None], K)[0]
+        centre = _drawable(np.asarray(t, dtype=np.float64)[None], K) if labels else None
+        if centre is not None:
+            u, v = centre[0]
             cv2.putText(out, f"{categories.class_name(int(c))} {sc:.2f}", (int(u) + 3, int(v) - 3),
                         cv2.FONT_HERSHEY_SIMPLEX, 0.4, PRED_COLOR, 1, cv2.LINE_AA)
     return out
