@@ -1,7 +1,8 @@
 """Error analysis of a trained model on a test index: what keeps its mAP low (issue 7, item 6).
 
 Predicts the index with the product's inference path (:class:`yopo.predict.Predictor`, the
-checkpoint's recorded params), scores it under ``--protocol``, then prints
+checkpoint's recorded params), scores it under ``--protocol`` (with the readings' intervals over
+``--bootstrap`` resamples of the test scenes, :mod:`yopo.evaluation.bootstrap`), then prints
 
 1. the **false-positive breakdown** (:func:`yopo.evaluation.diagnostics.error_breakdown`):
    among the top K predictions pooled over the images (K = 0.5 / 1 / 2 / 4 x the GT count), how
@@ -45,8 +46,9 @@ def _median(values) -> float | None:
 
 
 def analyse(records: list[dict], categories, protocol: str, focal_px: float | None, iou_threshold: float = 0.5,
-            oracle_min_iou: float = 0.3) -> dict:
-    """All figures of the report as one dict (see the module docstring)."""
+            oracle_min_iou: float = 0.3, bootstrap: int = 0) -> dict:
+    """All figures of the report as one dict (see the module docstring); ``bootstrap`` resamples
+    of the test scenes give the model's readings their intervals (:mod:`yopo.evaluation.bootstrap`)."""
     import numpy as np
 
     from yopo.evaluation import evaluate
@@ -72,8 +74,10 @@ def analyse(records: list[dict], categories, protocol: str, focal_px: float | No
         per_class[categories.class_name(int(c))] = {
             "n": int(sel.sum()), "z_abs_cm": cm(_median(np.abs(errs["z"][sel]))), "z_signed_cm": 100 * float(errs["z"][sel].mean()),
             "uv": _median(errs["uv"][sel]), "rot_deg": _median(errs["rot_deg"][sel]), "size_rel": _median(errs["size_rel"][sel])}
+    full = evaluate(records, protocol, bootstrap_resamples=bootstrap)
     return {
-        "protocol": protocol, "images": len(records), "model": scores(records),
+        "protocol": protocol, "images": len(records), "model": {k: full["mean"].get(k) for k in SHOWN},
+        "bootstrap": full.get("bootstrap"),
         "breakdown": error_breakdown(records, iou_threshold),
         "pose_errors": {"found": int(errs["found"]), "n_gt": int(errs["n_gt"]),
                         "z_abs_cm": cm(_median(np.abs(errs["z"]))),
@@ -91,6 +95,11 @@ def format_report(rep: dict) -> str:
              "| | " + " | ".join(SHOWN) + " |", "|---|" + "---|" * len(SHOWN),
              "| model | " + " | ".join(f(rep["model"][k]) for k in SHOWN) + " |"]
     lines += ["| " + name + " | " + " | ".join(f(v[k]) for k in SHOWN) + " |" for name, v in rep["oracle"].items()]
+    if rep.get("bootstrap"):
+        from yopo.evaluation.bootstrap import format_intervals
+
+        lines += ["", "model " + format_intervals({"mean": rep["model"], "bootstrap": rep["bootstrap"],
+                                                   "num_images": rep["images"]}, SHOWN)]
     b = rep["breakdown"]
     lines += ["", f"false positives by 2D IoU >= {b['iou_threshold']} ({b['n_gt']} GT objects, {b['n_pred']} predictions, "
               f"recall at any score {100 * b['recall']:.1f} %):", "",
@@ -127,6 +136,8 @@ def main(argv=None) -> int:
     ap.add_argument("--max-images", type=int, default=None)
     ap.add_argument("--threads", type=int, default=None, help="torch threads (default: OMP_NUM_THREADS / torch's)")
     ap.add_argument("--json", default=None, help="also write the figures to this JSON file")
+    ap.add_argument("--bootstrap", type=int, default=1000, metavar="N",
+                    help="resampled sets of the test scenes for the intervals of the model's readings; 0: none")
     ap.add_argument("--selection", default=None, choices=["pairs", "argmax"],
                     help="detection selection (default: the checkpoint's evaluation.selection)")
     ap.add_argument("--nms-iou", type=float, default=None,
@@ -140,6 +151,8 @@ def main(argv=None) -> int:
     ap.add_argument("--score-threshold", type=float, default=None,
                     help="drop detections scored lower (default: the checkpoint's evaluation.score_threshold)")
     a = ap.parse_args(argv)
+    if a.bootstrap < 0:
+        ap.error(f"--bootstrap must be >= 0, got {a.bootstrap}")
     sys.path.insert(0, str(REPO))
     import torch
 
@@ -158,7 +171,7 @@ def main(argv=None) -> int:
     size = predictor.input_size
     K0 = records[0]["K"] if records else None
     focal = None if K0 is None else float(K0[0][0]) * (size[0] / index[0].width if size else 1.0)
-    rep = analyse(records, predictor.categories, a.protocol, focal)
+    rep = analyse(records, predictor.categories, a.protocol, focal, bootstrap=a.bootstrap)
     print(format_report(rep))
     if a.json:
         write_json_atomic(a.json, json.loads(json.dumps(rep, default=float)))

@@ -31,6 +31,24 @@ def test_evaluate_cli_writes_metrics_json(tmp_path, capsys):
     assert "protocol=strict" in capsys.readouterr().out
 
 
+def test_evaluate_cli_bootstrap_from_params_and_flag(tmp_path, capsys):
+    write_predictions(tmp_path / "pred.npz", random_records(6, 12))
+    out = tmp_path / "metrics.json"
+    assert main(["evaluate", str(tmp_path / "pred.npz"), "--out", str(out)]) == 0
+    b = json.loads(out.read_text())["bootstrap"]  # params evaluation.bootstrap: 1000 resamples, 90 %
+    assert (b["resamples"], b["level"], b["units"], b["groups"]) == (1000, 0.9, "images", 12)
+    assert set(b["mean"]) == set(KEYS) and {"low", "high", "std", "bias"} == set(b["mean"]["IoU25"])
+    assert "90 % intervals (1000 resamples of the 12 images): IoU25 " in capsys.readouterr().out
+    assert main(["evaluate", str(tmp_path / "pred.npz"), "--out", str(out), "--bootstrap", "25"]) == 0
+    assert json.loads(out.read_text())["bootstrap"]["resamples"] == 25
+    capsys.readouterr()
+    assert main(["evaluate", str(tmp_path / "pred.npz"), "--out", str(out), "--bootstrap", "0"]) == 0
+    assert "bootstrap" not in json.loads(out.read_text()) and "intervals" not in capsys.readouterr().out
+    out.unlink()
+    assert main(["evaluate", str(tmp_path / "pred.npz"), "--out", str(out), "--bootstrap", "-1"]) == 2
+    assert "--bootstrap" in capsys.readouterr().err and not out.exists()
+
+
 def test_evaluate_cli_bad_input_exit_code_2(tmp_path, capsys):
     recs = random_records(5, 3)
     np.savez(tmp_path / "junk.npz", a=np.zeros(3))

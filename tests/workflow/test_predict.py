@@ -247,6 +247,10 @@ def test_error_analysis_benchmark_reports_every_table_on_an_index(checkpoint, te
     for row in rep["breakdown"]["top"]:
         assert sum(row[k] for k in ERROR_KINDS) == row["k"] <= rep["breakdown"]["n_pred"]
     assert len(rep["oracle"]) == len(bench.ORACLES) and "+gt z,uv,rot,size" in rep["oracle"]
+    # the readings' intervals: scenes of two frames drawn whole (synthetic REAL-like ids name their scene)
+    boot = rep["bootstrap"]
+    assert (boot["resamples"], boot["units"], boot["groups"]) == (1000, "scenes", len({index[i].image_id.rsplit("/", 1)[0]
+                                                                                    for i in range(len(index))}))
     depth = rep["depth_sources"]
     assert depth["detections"]["n"] == rep["pose_errors"]["found"] and depth["class_mean_size"]["n"] == n_gt
     # with NMS the duplicates of the same predictions are gone (a random model: many pairs share a box)
@@ -263,4 +267,8 @@ def test_error_analysis_benchmark_reports_every_table_on_an_index(checkpoint, te
     assert json.loads(out.read_text())["breakdown"]["n_pred"] == 0
     printed = capsys.readouterr().out
     assert "| model |" in printed and "| top K |" in printed and "false positives" in printed
+    assert "model 90 % intervals (1000 resamples of the " in printed
+    assert bench.main(["--checkpoint", str(checkpoint), "--index", str(test_index), "--json", str(out),
+                       "--bootstrap", "0"]) == 0
+    assert json.loads(out.read_text())["bootstrap"] is None and "intervals" not in capsys.readouterr().out
     assert "depth error sources" in printed and "class-mean size" in printed

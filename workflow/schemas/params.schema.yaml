@@ -304,6 +304,13 @@ properties:
       convention: {enum: [auto, srt, metric], default: auto}
       viz_examples: {$ref: "#/$defs/nonneg_int", default: 4}
       viz_score_threshold: {type: number, minimum: 0, maximum: 1, default: 0.3}
+      bootstrap:
+        type: object
+        additionalProperties: false
+        properties:
+          resamples: {$ref: "#/$defs/nonneg_int", default: 1000}
+          level: {type: number, exclusiveMinimum: 0, exclusiveMaximum: 1, default: 0.9}
+          seed: {$ref: "#/$defs/nonneg_int", default: 0}
 
   workflow:
     # Which index folders each training run uses and how each test set is evaluated

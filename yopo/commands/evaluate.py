@@ -5,7 +5,9 @@ per-image result pickles (NOCS / object-deformnet / DMSR ``.pkl``; folders are s
 recursively) under one of the protocols ``nocs`` (object-deformnet ``compute_mAP``, the
 paper's headline), ``strict`` (LaPose/GIVEPose) or ``housecat``. Protocol, ``top_n`` and
 ``score_threshold`` default to the ``evaluation:`` section of the params file; the flags
-override it. The metrics JSON records its protocol. With ``--image-root`` a few images
+override it. The metrics JSON records its protocol and (``evaluation.bootstrap``,
+``--bootstrap``) the spread, bias and intervals of its means over resampled test scenes
+(:mod:`yopo.evaluation.bootstrap`). With ``--image-root`` a few images
 (``evaluation.viz_examples``) are drawn with predicted (red) and GT (green) cuboids into
 ``<out stem>_viz/`` next to the metrics (or ``--viz-dir``), each with its own K: the one
 ``yopo predict`` stores per image, else that of ``--index`` (the test index the predictions were
@@ -29,6 +31,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="RT convention of result pickles (default: params evaluation.convention)")
     parser.add_argument("--top-n", type=int, default=None, help="predictions kept per image (default: params)")
     parser.add_argument("--score-threshold", type=float, default=None, help="drop predictions below (default: params)")
+    parser.add_argument("--bootstrap", type=int, default=None, metavar="N",
+                        help="resampled sets of the test scenes for the intervals of the means; 0: none "
+                             "(default: params evaluation.bootstrap.resamples)")
     parser.add_argument("--params", default=None, help="params YAML (default: params.yaml of the repository)")
     parser.add_argument("--viz-dir", default=None,
                         help="draw a few images here (needs --image-root; default with it: <out stem>_viz/ next to --out)")
@@ -43,6 +48,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     from . import check_count, check_output, check_score, check_top_n
     from ..config import DEFAULT_PARAMS, load_params
+    from ..evaluation.bootstrap import format_intervals
     from ..evaluation.io import load_results, result_files
     from ..evaluation.nocs_metrics import evaluate, get_protocol, write_metrics
     from ..io import ConfigError, DataError
@@ -50,6 +56,7 @@ def run(args: argparse.Namespace) -> int:
     check_top_n(args.top_n)
     check_score(args.score_threshold)
     check_count(args.viz_count, "--viz-count")
+    check_count(args.bootstrap, "--bootstrap")
     if args.viz_dir and not args.image_root:  # the images would be looked up under the working folder
         raise ConfigError(f"--viz-dir {args.viz_dir}: needs --image-root (the folder the image ids are relative to)")
     viz_dir = args.viz_dir or (str(Path(args.out).with_name(Path(args.out).stem + "_viz")) if args.image_root else None)
@@ -76,12 +83,17 @@ def run(args: argparse.Namespace) -> int:
         drawn = index_intrinsics(records, args.index)
     else:
         drawn = records
-    metrics = evaluate(records, proto, score_threshold=thr, top_n=top_n)
+    boot = params.get("bootstrap") or {}
+    resamples = args.bootstrap if args.bootstrap is not None else boot.get("resamples", 0)
+    metrics = evaluate(records, proto, score_threshold=thr, top_n=top_n, bootstrap_resamples=resamples,
+                       bootstrap_level=boot.get("level", 0.9), bootstrap_seed=boot.get("seed", 0))
     metrics["source_files"] = [str(f) for f in files[:5]] + ([f"... {len(files)} files in all"] if len(files) > 5 else [])
     write_metrics(metrics, args.out)
     m = metrics["mean"]
     print(f"{args.out}: protocol={proto.name} images={metrics['num_images']} "
           + " ".join(f"{k}={v:.1f}" for k, v in m.items() if v is not None))
+    if "bootstrap" in metrics:
+        print(format_intervals(metrics))
     if viz_dir:
         from ..viz import write_examples
 

@@ -645,8 +645,73 @@ def _select_predictions(flat: FlatResults, score_threshold: float | None, top_n:
     return idx
 
 
-def evaluate_flat(flat: FlatResults, protocol: str | Protocol = "nocs") -> dict[str, Any]:
-    """Evaluate concatenated results; see :func:`evaluate`."""
+@dataclass
+class Matches:
+    """What the greedy matching decided, per prediction and per GT: everything AP needs.
+
+    Matching never crosses images (it runs per image and class), so these flags stay valid for
+    any multiset of the images, which is what :func:`class_average_precisions` with ``counts``
+    and the bootstrap (:mod:`yopo.evaluation.bootstrap`) use. Predictions and GTs are in the
+    evaluator's group order; ``pose_pred`` / ``pose_gt`` index the predictions and GTs that take
+    part in pose matching (the protocol's IoU filter).
+    """
+
+    num_images: int
+    pred_image: np.ndarray    # (P,) image of each prediction
+    pred_class: np.ndarray    # (P,)
+    pred_score: np.ndarray    # (P,) float64
+    iou_matched: np.ndarray   # (len(IOU_METRICS), P) bool
+    pose_pred: np.ndarray     # (Q,) positions in the P predictions
+    pose_matched: np.ndarray  # (len(POSE_METRICS), Q) bool
+    gt_image: np.ndarray      # (G,)
+    gt_class: np.ndarray      # (G,)
+    pose_gt: np.ndarray       # positions in the G GTs counted in the pose APs' denominators
+
+
+def _repeated(image_of: np.ndarray, counts: np.ndarray | None) -> np.ndarray | slice:
+    """Positions of the items whose image is drawn ``counts[image]`` times, each that often."""
+    if counts is None:
+        return slice(None)
+    return np.repeat(np.arange(len(image_of)), counts[image_of])
+
+
+def class_average_precisions(m: Matches, categories: CategorySet,
+                             counts: np.ndarray | None = None) -> dict[str, dict[str, float | None]]:
+    """AP (percent) of every metric per class; ``None`` for a class without GT.
+
+    ``counts`` (one non-negative int per image) evaluates the multiset in which image ``i``
+    appears ``counts[i]`` times, as if its predictions and GTs were repeated that often.
+    """
+    pi, gi = _repeated(m.pred_image, counts), _repeated(m.gt_image, counts)
+    pred_cls, scores, iou_pm = m.pred_class[pi], m.pred_score[pi], m.iou_matched[:, pi]
+    gt_cls = m.gt_class[gi]
+    qi = _repeated(m.pred_image[m.pose_pred], counts)
+    pose_cls, pose_scores = m.pred_class[m.pose_pred][qi], m.pred_score[m.pose_pred][qi]
+    pose_pm = m.pose_matched[:, qi]
+    pose_gt_cls = m.gt_class[m.pose_gt][_repeated(m.gt_image[m.pose_gt], counts)]
+    per_class: dict[str, dict[str, float | None]] = {}
+    for c in range(1, categories.num_classes + 1):
+        name = categories.class_name(c)
+        ngt = int(np.sum(gt_cls == c))
+        if ngt == 0:
+            per_class[name] = {k: None for k in METRIC_NAMES}
+            continue
+        sel, psel = pred_cls == c, pose_cls == c
+        vals = list(voc_ap(iou_pm[:, sel], scores[sel], ngt))
+        vals += list(voc_ap(pose_pm[:, psel], pose_scores[psel], int(np.sum(pose_gt_cls == c))))
+        per_class[name] = {k: float(v) * 100.0 for k, v in zip(METRIC_NAMES, vals)}
+    return per_class
+
+
+def class_mean(per_class: Mapping[str, Mapping[str, float | None]]) -> tuple[dict[str, float | None], list[str]]:
+    """The reported mean of each metric over the classes that have GT, and those classes."""
+    with_gt = [n for n, v in per_class.items() if v["IoU50"] is not None]
+    mean = {k: (float(np.mean([per_class[n][k] for n in with_gt])) if with_gt else None) for k in METRIC_NAMES}
+    return mean, with_gt
+
+
+def match_flat(flat: FlatResults, protocol: str | Protocol = "nocs") -> Matches:
+    """The protocol's matching of concatenated results (its per-image part; AP is computed from it)."""
     proto = get_protocol(protocol)
     cats = proto.categories
     K = cats.num_classes
@@ -688,41 +753,38 @@ def evaluate_flat(flat: FlatResults, protocol: str | Protocol = "nocs") -> dict[
     qP, qG = po[pose_pred[q_pair_pred]], go[pose_gt[q_pair_gt]]
     theta, shift = pose_errors(_rotation_part(flat.pred_A[qP]), flat.pred_t[qP],
                                _rotation_part(flat.gt_A[qG]), flat.gt_t[qG], gt_sym[qG], proto)
-    cells = proto.cells()
-    cell_arr = np.array(list(cells.values()), dtype=np.float64)
-    pose_pm_sub, pose_gm_sub = _match_groups(
+    cell_arr = np.array(list(proto.cells().values()), dtype=np.float64)  # POSE_METRICS' order
+    pose_pm, _ = _match_groups(
         np.arange(len(pose_pred)), pp_g, kg, groups.n_groups, q_pair_pred, q_pair_gt, q_gt_start,
         [theta, shift], "pose", cell_arr, len(pose_pred), len(pose_gt))
 
-    # ---- AP per class
-    pred_cls = flat.pred_class[po]
-    gt_cls = flat.gt_class[go]
-    scores64 = flat.pred_score[po].astype(np.float64)
-    per_class: dict[str, dict[str, float | None]] = {}
-    iou_cols = [IOU_THRESHOLDS.index(v) for v in IOU_METRICS.values()]
-    for c in range(1, K + 1):
-        name = cats.class_name(c)
-        ngt = int(np.sum(gt_cls == c))
-        if ngt == 0:
-            per_class[name] = {m: None for m in METRIC_NAMES}
-            continue
-        sel = pred_cls == c
-        iou_ap = voc_ap(iou_pm[iou_cols][:, sel], scores64[sel], ngt)
-        psel = pred_cls[pose_pred] == c
-        pose_ap = voc_ap(pose_pm_sub[:, psel], scores64[pose_pred][psel], int(np.sum(gt_cls[pose_gt] == c)))
-        vals = list(iou_ap) + list(pose_ap)
-        per_class[name] = {m: float(v) * 100.0 for m, v in zip(METRIC_NAMES, vals)}
-    with_gt = [n for n, v in per_class.items() if v["IoU50"] is not None]
-    mean = {m: (float(np.mean([per_class[n][m] for n in with_gt])) if with_gt else None) for m in METRIC_NAMES}
+    return Matches(
+        num_images=int(flat.num_images), pred_image=flat.pred_image[po], pred_class=flat.pred_class[po],
+        pred_score=flat.pred_score[po].astype(np.float64),
+        iou_matched=iou_pm[[IOU_THRESHOLDS.index(v) for v in IOU_METRICS.values()]],
+        pose_pred=pose_pred, pose_matched=pose_pm, gt_image=flat.gt_image[go], gt_class=flat.gt_class[go],
+        pose_gt=pose_gt)
+
+
+def evaluate_flat(flat: FlatResults, protocol: str | Protocol = "nocs") -> dict[str, Any]:
+    """Evaluate concatenated results; see :func:`evaluate`."""
+    proto = get_protocol(protocol)
+    return _report(match_flat(flat, proto), proto)
+
+
+def _report(matches: Matches, proto: Protocol) -> dict[str, Any]:
+    """The metrics dict of a matching (see :func:`evaluate`)."""
+    per_class = class_average_precisions(matches, proto.categories)
+    mean, with_gt = class_mean(per_class)
     return {
         "protocol": proto.name,
-        "num_images": int(flat.num_images),
+        "num_images": int(matches.num_images),
         "mean": mean,
         "per_class": per_class,
         "mean_over": with_gt,
         "iou_axis": proto.iou_axis,
-        "num_predictions": int(n_pred),
-        "num_gt": int(n_gt),
+        "num_predictions": int(len(matches.pred_class)),
+        "num_gt": int(len(matches.gt_class)),
         "protocol_details": proto.describe(),
     }
 
@@ -730,6 +792,7 @@ def evaluate_flat(flat: FlatResults, protocol: str | Protocol = "nocs") -> dict[
 def evaluate(
     records: Iterable[Mapping[str, Any]], protocol: str | Protocol = "nocs", *,
     score_threshold: float | None = None, top_n: int | None = None,
+    bootstrap_resamples: int = 0, bootstrap_level: float = 0.9, bootstrap_seed: int = 0,
 ) -> dict[str, Any]:
     """Metrics of per-image records (format: :mod:`yopo.evaluation.io`) under ``protocol``.
 
@@ -738,26 +801,37 @@ def evaluate(
     ``top_n`` per image, before evaluation (both change pose mAP under the community rules).
     Returns the metrics dict: ``protocol``, ``num_images``, ``mean`` and ``per_class`` with
     IoU25/50/75, 5deg2cm, 5deg5cm, 10deg2cm, 10deg5cm, 10deg10cm, 10deg, 10cm in percent
-    (``None`` for a class without GT), plus descriptive extra keys.
+    (``None`` for a class without GT), plus descriptive extra keys. With ``bootstrap_resamples``
+    it also holds ``bootstrap``: the spread, bias and intervals of the means over sets of
+    resampled scenes (:func:`yopo.evaluation.bootstrap.bootstrap_intervals`, at ``bootstrap_level``,
+    seeded by ``bootstrap_seed``), from the same matching.
     """
+    from .bootstrap import bootstrap_intervals, check_bootstrap, scene_groups
     from .io import validate_records
 
     proto = get_protocol(protocol)
+    if bootstrap_resamples:
+        check_bootstrap(bootstrap_resamples, bootstrap_level)  # before the work, not after it
     recs = validate_records(records, proto.categories)
     flat = flatten_records(recs)
     idx = _select_predictions(flat, score_threshold, top_n)
     if len(idx) != len(flat.pred_class):
         for f in ("pred_image", "pred_class", "pred_score", "pred_A", "pred_t", "pred_scales"):
             setattr(flat, f, getattr(flat, f)[idx])
-    out = evaluate_flat(flat, proto)
+    matches = match_flat(flat, proto)
+    out = _report(matches, proto)
     out["score_threshold"] = score_threshold
     out["top_n"] = top_n
+    if bootstrap_resamples:
+        out["bootstrap"] = bootstrap_intervals(matches, proto.categories, bootstrap_resamples, bootstrap_level,
+                                               bootstrap_seed, scene_groups([r.get("image_id") for r in recs]))
     return out
 
 
 __all__ = [
     "IOU_THRESHOLDS", "METRIC_NAMES", "POSE_METRICS", "PROTOCOLS", "Protocol", "get_protocol",
     "pair_iou", "pose_errors", "voc_ap", "evaluate", "evaluate_flat", "flatten_records", "FlatResults",
+    "Matches", "match_flat", "class_average_precisions", "class_mean",
     "evaluate_files", "write_metrics",
 ]
 
