@@ -75,6 +75,8 @@ def test_scenes_are_drawn_whole():
     b = bootstrap_intervals(_matches(recs), NOCS, resamples=20, groups=one_scene)
     assert b["units"] == "scenes" and b["groups"] == 1
     assert all(v["std"] in (None, pytest.approx(0, abs=1e-9)) for v in b["mean"].values())
+    labelled = bootstrap_intervals(_matches(recs), NOCS, resamples=20, groups=np.repeat([7, 3], [5, len(recs) - 5]))
+    assert labelled["groups"] == 2  # any labels, counted by their distinct values
     by_image = bootstrap_intervals(_matches(recs), NOCS, resamples=20)
     assert by_image["units"] == "images" and by_image["groups"] == len(recs)
     assert by_image["mean"]["IoU25"]["std"] > 0

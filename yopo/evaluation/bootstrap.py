@@ -64,8 +64,8 @@ def bootstrap_intervals(matches: Matches, categories: CategorySet, resamples: in
         resamples: number of resampled sets (each of as many groups as the set has).
         level: the interval's coverage, in (0, 1).
         seed: seed of the draws (the same seed gives the same figures).
-        groups: the group (scene) of each image, in the order of the records (:func:`scene_groups`);
-            ``None``: every image is its own group.
+        groups: a label of the group (scene) of each image, in the order of the records
+            (:func:`scene_groups`); ``None``: every image is its own group.
 
     Returns:
         ``{"resamples", "level", "seed", "units", "groups", "mean": {metric: {"low", "high",
@@ -76,9 +76,10 @@ def bootstrap_intervals(matches: Matches, categories: CategorySet, resamples: in
     n = int(matches.num_images)
     if groups is None:
         groups = np.arange(n)
-    groups = np.asarray(groups, dtype=np.int64)
+    groups = np.asarray(groups)
     if groups.shape != (n,):
         raise ValueError(f"bootstrap groups: {groups.shape[0] if groups.ndim else 0} entries for {n} images")
+    _, groups = np.unique(groups, return_inverse=True)  # any labels -> 0 .. n_groups - 1
     n_groups = int(groups.max()) + 1 if n else 0
     reading, _ = class_mean(class_average_precisions(matches, categories))
     rng = np.random.default_rng(seed)
@@ -105,7 +106,7 @@ def bootstrap_intervals(matches: Matches, categories: CategorySet, resamples: in
 
 
 def format_intervals(metrics: dict[str, Any], names: tuple[str, ...] = ("IoU25", "IoU50", "10cm", "10deg10cm")) -> str:
-    """One line: each named mean with its interval and spread, e.g. ``IoU25 37.1 [30.1, 42.1] sd 3.4``."""
+    """One line: each named mean with its interval and spread, e.g. ``IoU25 37.1 [29.7, 42.2] sd 3.9``."""
     b = metrics["bootstrap"]
     parts = []
     for k in names:
