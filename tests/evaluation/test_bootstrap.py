@@ -13,6 +13,7 @@ from yopo.evaluation.io import validate_records
 from yopo.evaluation.nocs_metrics import (
     METRIC_NAMES,
     class_average_precisions,
+    class_mean,
     evaluate,
     flatten_records,
     get_protocol,
@@ -96,8 +97,7 @@ def test_basic_interval_is_the_quantiles_reflected_about_the_reading():
 
 
 def _draws(recs, resamples, seed, metric):
-    from yopo.evaluation.nocs_metrics import class_mean
-
+    """The resampled readings of ``metric`` as bootstrap_intervals draws them (images as the units)."""
     m = _matches(recs)
     rng = np.random.default_rng(seed)
     n = len(recs)
