@@ -189,8 +189,8 @@ evaluation:
   convention: auto            # RTs of community result pickles: auto | srt ([sR|t] + normalised scales) | metric
   viz_examples: 4             # images drawn (pred red / GT green cuboids) next to every evaluation
   viz_score_threshold: 0.3    # predictions drawn from this score
-  bootstrap:                  # intervals of every reported mean over resampled test images (yopo.evaluation.bootstrap):
-    resamples: 1000           # how far a reading would move with another draw of as many test images; 0: off
+  bootstrap:                  # intervals of every reported mean over resampled test scenes (yopo.evaluation.bootstrap):
+    resamples: 1000           # how far a reading would move with another draw of as many test scenes; 0: off
     level: 0.9                # the interval's coverage (its ends: the 5 and 95 % quantiles at 0.9)
     seed: 0                   # seed of the draws
 
